@@ -1,0 +1,472 @@
+"""NRMP: neural regularized motion planning, a receding-horizon MPC solved by unrolled ADMM.
+
+Notation
+--------
+Frames: everything here is in the *world frame*. Shapes use ``T`` (horizon, static) and ``K``
+(obstacle points per step, static ``max_points``).
+
+* ``s: (T+1, 3)`` states ``s_k = [x, y, th]``, ``k = 0..T``; ``p_k = s_k[:2]`` the position.
+* ``u: (T, 2)`` controls ``u_k = [v, w]``, ``k = 0..T-1``.
+* ``d: (T,)`` safety distances ``d_t``, ``t = 1..T`` (index ``t-1``).
+* Obstacle data per horizon step ``t = 1..T`` (index ``t-1``): points ``o: (T, K, 2)``, DUNE
+  features ``lam: (T, K, 2)`` and ``mu_h = mu^T h: (T, K)``, weights ``w: (T, K)`` and a boolean
+  ``mask: (T, K)`` (``False`` = padding; its values may be anything, NaN included).
+
+Problem (``q_s`` scalar or per coordinate, ``*`` elementwise)::
+
+    min  sum_{k=0..T} ||q_s * (s_k - s_ref_k)||^2 + sum_{k=0..T-1} (p_u (v_k - v_ref_k))^2
+         + (bk/2) sum_{k=0..T} ||s_k - s_bar_k||^2 - eta sum_t d_t
+         + (rho_1/2) sum_{t,i} mask w_{t,i} min(0, lam_{t,i}^T (p_t - o_{t,i}) - mu_h_{t,i} - d_t)^2
+    s.t. s_{k+1} = A_k s_k + B_k u_k + c_k   (linearized unicycle about (s_bar, u_bar)),  s_0 given,
+         u_min <= u_k <= u_max,  |u_0 - u_prev| <= a_max dt,  |u_{k+1} - u_k| <= a_max dt,
+         d_min <= d_t <= d_max.
+
+Method
+------
+1. *Condense* the dynamics: stacking ``S = [s_1; ..; s_T]`` gives ``L S = B u + r`` with ``L`` unit
+   block-lower-bidiagonal, so ``S = S0 + Su u`` (one triangular solve). The decision vector is
+   ``x = [u_0, .., u_{T-1}, d_1, .., d_T]`` (``n = 3T``).
+2. The problem becomes ``min 1/2 x^T P x + q^T x + sum_j f_j((A x)_j)`` with rows of ``A``: the
+   ``u`` box (``2T``), the rates (``2T``, the first one against ``u_prev``), the ``d`` box (``T``)
+   -- ``f_j`` the indicator of ``[l_j, u_j]`` -- and one row per obstacle point (``T K``), ``f_j(z) =
+   (c_j/2) min(0, z + b_j)^2`` with ``c_j = rho_1 w_j`` (closed-form prox).
+3. OSQP-style ADMM (Stellato et al. 2020) on that splitting, with Ruiz equilibration, per-row
+   ``rho`` (hinge rows scaled by ``rho_hinge_factor``), over-relaxation ``alpha`` and a fixed
+   number of stages; each stage re-adapts ``rho`` from the residual ratio, factors the small
+   ``n x n`` matrix ``P + sigma I + A^T R A`` once, then runs a fixed number of iterations in
+   ``lax.scan``. Everything is a static-shape, branch-free computation: jit, vmap and reverse-mode
+   autodiff (by unrolling) all work; the preconditioner (scaling, ``rho``) is treated as a
+   constant under differentiation (``stop_gradient``), which leaves the fixed point unchanged.
+
+Warm start: :class:`NRMPWarm` holds the unscaled ``(x, z, y)`` and the ``rho`` multiplier of a
+previous solve; :func:`solve` rescales it for the new problem.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+from jax.scipy.linalg import cho_factor, cho_solve, solve_triangular
+
+from mfneupan_jax.robot import linearize
+
+__all__ = [
+    "NRMPConfig",
+    "NRMPWeights",
+    "NRMPProblem",
+    "NRMPStats",
+    "NRMPWarm",
+    "NRMPSolution",
+    "init_warm",
+    "solve",
+    "objective",
+    "condense",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class NRMPConfig:
+    """Static NRMP settings (hashable: pass as a static argument of ``jax.jit``).
+
+    Attributes:
+      horizon: ``T``, number of control steps.
+      dt: step in seconds.
+      max_points: ``K``, obstacle points per horizon step (padded with a mask).
+      u_min, u_max: control box ``[v, w]``; ``u_min[0]`` is the reverse-speed limit.
+      a_max: acceleration limits ``[a_v, a_w]``; the rate bound per step is ``a_max * dt``.
+      iterations: total ADMM iterations (split evenly over ``stages``).
+      stages: number of rho-adaptation/refactorization stages (``iterations % stages == 0``).
+      rho: initial ADMM penalty for constraint rows (scaled space).
+      rho_hinge_factor: penalty multiplier for obstacle (squared-hinge) rows.
+      sigma: proximal regularization of ``x``.
+      alpha: over-relaxation in ``(0, 2)``.
+      scaling_iters: Ruiz equilibration passes (0 disables scaling).
+      unroll: ``lax.scan`` unroll factor of the inner iteration loop.
+    """
+
+    horizon: int = 10
+    dt: float = 0.1
+    max_points: int = 10
+    u_min: tuple[float, float] = (-1.0, -3.0)
+    u_max: tuple[float, float] = (8.0, 3.0)
+    a_max: tuple[float, float] = (8.0, 3.0)
+    iterations: int = 200
+    stages: int = 4
+    rho: float = 0.1
+    rho_hinge_factor: float = 1.0
+    sigma: float = 1e-6
+    alpha: float = 1.6
+    scaling_iters: int = 10
+    unroll: int = 1
+
+    def __post_init__(self):
+        if self.horizon < 1 or self.max_points < 0:
+            raise ValueError("horizon must be >= 1 and max_points >= 0")
+        if self.stages < 1 or self.iterations < self.stages or self.iterations % self.stages:
+            raise ValueError(
+                f"iterations ({self.iterations}) must be a positive multiple of stages ({self.stages})"
+            )
+        if not 0.0 < self.alpha < 2.0:
+            raise ValueError(f"alpha must lie in (0, 2), got {self.alpha}")
+        if any(lo > hi for lo, hi in zip(self.u_min, self.u_max)):
+            raise ValueError("u_min must not exceed u_max")
+
+
+class NRMPWeights(NamedTuple):
+    """Differentiable NRMP weights (a pytree; each leaf a scalar, ``q_s`` may be ``(3,)``)."""
+
+    q_s: jax.Array | float = 0.4
+    p_u: jax.Array | float = 0.4
+    eta: jax.Array | float = 15.0
+    rho_1: jax.Array | float = 400.0
+    d_min: jax.Array | float = 0.1
+    d_max: jax.Array | float = 1.0
+    bk: jax.Array | float = 0.1
+
+
+class NRMPProblem(NamedTuple):
+    """One NRMP instance; index ``t-1`` of the obstacle arrays is horizon step ``t``."""
+
+    s0: jax.Array  # (3,)
+    s_bar: jax.Array  # (T+1, 3)
+    u_bar: jax.Array  # (T, 2)
+    s_ref: jax.Array  # (T+1, 3)
+    v_ref: jax.Array  # (T,)
+    u_prev: jax.Array  # (2,)
+    points: jax.Array  # (T, K, 2)
+    lam: jax.Array  # (T, K, 2)
+    mu_h: jax.Array  # (T, K)
+    weights: jax.Array  # (T, K)
+    mask: jax.Array  # (T, K) bool
+
+
+class NRMPStats(NamedTuple):
+    """Solver status as data (unscaled infinity norms)."""
+
+    iterations: jax.Array  # int32, iterations run
+    primal_residual: jax.Array  # ||A x - z||_inf
+    dual_residual: jax.Array  # ||P x + q + A^T y||_inf
+    objective: jax.Array  # objective() at the returned (s, u, d)
+    rho: jax.Array  # final rho multiplier
+    constraint_violation: jax.Array  # max violation of the hard bounds by the returned u, d
+
+
+class NRMPWarm(NamedTuple):
+    """ADMM state for a warm start (unscaled)."""
+
+    x: jax.Array  # (3T,)  [u flattened, d]
+    z: jax.Array  # (m,)
+    y: jax.Array  # (m,)
+    rho_scale: jax.Array  # ()
+
+
+class NRMPSolution(NamedTuple):
+    s: jax.Array  # (T+1, 3)
+    u: jax.Array  # (T, 2)
+    d: jax.Array  # (T,)
+    warm: NRMPWarm
+    stats: NRMPStats
+
+
+# --------------------------------------------------------------------------------------------
+# Problem assembly
+# --------------------------------------------------------------------------------------------
+
+
+def _num_rows(cfg: NRMPConfig) -> tuple[int, int]:
+    """(number of box/rate rows, number of hinge rows)."""
+    T = cfg.horizon
+    return 5 * T, T * cfg.max_points
+
+
+def condense(cfg: NRMPConfig, problem: NRMPProblem):
+    """States as an affine map of the flattened controls.
+
+    Returns:
+      ``S0: (T, 3)`` and ``Su: (T, 3, 2T)`` with ``s_{k} = S0[k-1] + Su[k-1] @ u.reshape(-1)`` for
+      ``k = 1..T`` under the linearized dynamics about ``(s_bar, u_bar)``.
+    """
+    T = cfg.horizon
+    dtype = problem.s0.dtype
+    A, B, c = linearize(problem.s_bar[:-1], problem.u_bar, cfg.dt)
+    eye_t = jnp.eye(T, dtype=dtype)
+    # L = I - blocksub(A_1..A_{T-1}); rows k (state s_{k+1}), cols k-1 (state s_k).
+    sub = jnp.einsum("kij,kl->kilj", A[1:], eye_t[1:, 1:]).reshape(3 * (T - 1), 3 * (T - 1))
+    L = jnp.eye(3 * T, dtype=dtype) - jnp.pad(sub, ((3, 0), (0, 3)))
+    Bblk = jnp.einsum("kij,kl->kilj", B, eye_t).reshape(3 * T, 2 * T)
+    r = c.at[0].add(A[0] @ problem.s0).reshape(3 * T, 1)
+    sol = solve_triangular(L, jnp.concatenate([Bblk, r], axis=1), lower=True, unit_diagonal=True)
+    Su = sol[:, : 2 * T].reshape(T, 3, 2 * T)
+    S0 = sol[:, 2 * T].reshape(T, 3)
+    return S0, Su
+
+
+def _masked_obstacles(problem: NRMPProblem):
+    """Obstacle arrays with padding replaced by zeros *before* any arithmetic (no NaN leaks)."""
+    m = problem.mask
+    m2 = m[..., None]
+    pts = jnp.where(m2, problem.points, 0.0)
+    lam = jnp.where(m2, problem.lam, 0.0)
+    mu_h = jnp.where(m, problem.mu_h, 0.0)
+    w = jnp.where(m, problem.weights, 0.0)
+    return pts, lam, mu_h, w, m
+
+
+class _QP(NamedTuple):
+    """``min 1/2 x^T P x + q^T x + sum_j f_j((A x)_j)`` (unscaled)."""
+
+    P: jax.Array  # (n, n)
+    q: jax.Array  # (n,)
+    A: jax.Array  # (m, n)
+    lo: jax.Array  # (m,) box rows: bounds; hinge rows: 0
+    hi: jax.Array  # (m,)
+    c: jax.Array  # (m,) hinge curvature (0 on box rows)
+    b: jax.Array  # (m,) hinge offset (0 on box rows)
+    S0: jax.Array  # (T, 3)
+    Su: jax.Array  # (T, 3, 2T)
+
+
+def _build_qp(cfg: NRMPConfig, weights: NRMPWeights, problem: NRMPProblem) -> _QP:
+    T, K = cfg.horizon, cfg.max_points
+    dtype = problem.s0.dtype
+    f = lambda v: jnp.asarray(v, dtype)  # noqa: E731
+    S0, Su = condense(cfg, problem)
+    Su_flat = Su.reshape(3 * T, 2 * T)
+
+    q2 = jnp.broadcast_to(f(weights.q_s) ** 2, (3,))
+    bk = f(weights.bk)
+    wdiag = jnp.tile(2.0 * q2 + bk, T)  # (3T,)
+    e = (2.0 * q2[None, :] * (S0 - problem.s_ref[1:]) + bk * (S0 - problem.s_bar[1:])).reshape(-1)
+    pu2 = f(weights.p_u) ** 2
+    v_sel = jnp.tile(jnp.array([1.0, 0.0], dtype), T)  # picks v entries of u_flat
+    P_uu = Su_flat.T @ (wdiag[:, None] * Su_flat) + jnp.diag(2.0 * pu2 * v_sel)
+    q_u = Su_flat.T @ e - 2.0 * pu2 * v_sel * jnp.repeat(problem.v_ref, 2)
+    P = jnp.zeros((3 * T, 3 * T), dtype).at[: 2 * T, : 2 * T].set(P_uu)
+    q = jnp.concatenate([q_u, jnp.full((T,), -f(weights.eta), dtype)])
+
+    # Box / rate / d rows.
+    I2 = jnp.eye(2 * T, dtype=dtype)
+    Z_ud = jnp.zeros((2 * T, T), dtype)
+    rate = I2 - jnp.eye(2 * T, k=-2, dtype=dtype)
+    A_box = jnp.concatenate(
+        [
+            jnp.concatenate([I2, Z_ud], axis=1),
+            jnp.concatenate([rate, Z_ud], axis=1),
+            jnp.concatenate([jnp.zeros((T, 2 * T), dtype), jnp.eye(T, dtype=dtype)], axis=1),
+        ],
+        axis=0,
+    )
+    umin = jnp.tile(jnp.asarray(cfg.u_min, dtype), T)
+    umax = jnp.tile(jnp.asarray(cfg.u_max, dtype), T)
+    da = jnp.tile(jnp.asarray(cfg.a_max, dtype) * cfg.dt, T)
+    u_prev_pad = jnp.concatenate([problem.u_prev.astype(dtype), jnp.zeros((2 * T - 2,), dtype)])
+    lo_box = jnp.concatenate([umin, u_prev_pad - da, jnp.full((T,), f(weights.d_min), dtype)])
+    hi_box = jnp.concatenate([umax, u_prev_pad + da, jnp.full((T,), f(weights.d_max), dtype)])
+
+    # Hinge rows: z_j = lam^T Sp_t u - d_t,  b_j = lam^T (P0_t - o) - mu_h.
+    pts, lam, mu_h, w, m = _masked_obstacles(problem)
+    Sp = Su[:, :2, :]  # (T, 2, 2T)
+    A_hu = jnp.einsum("tki,tin->tkn", lam, Sp)  # (T, K, 2T)
+    A_hd = -m.astype(dtype)[..., None] * jnp.eye(T, dtype=dtype)[:, None, :]  # (T, K, T)
+    A_h = jnp.concatenate([A_hu, A_hd], axis=-1).reshape(T * K, 3 * T)
+    b_h = (jnp.sum(lam * (S0[:, None, :2] - pts), axis=-1) - mu_h).reshape(-1)
+    c_h = (f(weights.rho_1) * w).reshape(-1)
+
+    zeros_box = jnp.zeros((5 * T,), dtype)
+    zeros_h = jnp.zeros((T * K,), dtype)
+    return _QP(
+        P=P,
+        q=q,
+        A=jnp.concatenate([A_box, A_h], axis=0),
+        lo=jnp.concatenate([lo_box, zeros_h]),
+        hi=jnp.concatenate([hi_box, zeros_h]),
+        c=jnp.concatenate([zeros_box, c_h]),
+        b=jnp.concatenate([zeros_box, b_h]),
+        S0=S0,
+        Su=Su,
+    )
+
+
+def _ruiz(cfg: NRMPConfig, qp: _QP):
+    """Ruiz equilibration of ``[[P + A_h^T C A_h, A^T], [A, 0]]``; returns (D, E, cost scale)."""
+    n, m = qp.P.shape[0], qp.A.shape[0]
+    dtype = qp.P.dtype
+    # The hinge curvature acts like extra Hessian where a penalty is active; include it so the
+    # scaling sees the stiff directions.
+    H = qp.P + qp.A.T @ (qp.c[:, None] * qp.A)
+    A = qp.A
+
+    def body(_, carry):
+        D, E = carry
+        Hs = D[:, None] * H * D[None, :]
+        As = E[:, None] * A * D[None, :]
+        col = jnp.maximum(jnp.max(jnp.abs(Hs), axis=0), jnp.max(jnp.abs(As), axis=0))
+        row = jnp.max(jnp.abs(As), axis=1)
+        col = jnp.where(col < 1e-4, 1.0, col)
+        row = jnp.where(row < 1e-4, 1.0, row)
+        return D / jnp.sqrt(col), E / jnp.sqrt(row)
+
+    D, E = lax.fori_loop(
+        0, cfg.scaling_iters, body, (jnp.ones((n,), dtype), jnp.ones((m,), dtype))
+    )
+    Hs = D[:, None] * H * D[None, :]
+    qs = D * qp.q
+    scale = jnp.maximum(jnp.mean(jnp.max(jnp.abs(Hs), axis=0)), jnp.max(jnp.abs(qs)))
+    scale = jnp.clip(scale, 1e-4, 1e4)
+    return D, E, 1.0 / scale
+
+
+# --------------------------------------------------------------------------------------------
+# ADMM
+# --------------------------------------------------------------------------------------------
+
+
+def init_warm(cfg: NRMPConfig, problem: NRMPProblem) -> NRMPWarm:
+    """A valid cold start: ``u = clip(u_bar)``, ``d = 0``, ``z = A x`` projected, ``y = 0``.
+
+    ``z`` is set to zero like ``x``'s image would be for ``x = 0``; ADMM corrects it in a few
+    iterations, so the exact choice only matters for the first steps.
+    """
+    T = cfg.horizon
+    n = 3 * T
+    m = sum(_num_rows(cfg))
+    dtype = problem.s0.dtype
+    return NRMPWarm(
+        x=jnp.zeros((n,), dtype),
+        z=jnp.zeros((m,), dtype),
+        y=jnp.zeros((m,), dtype),
+        rho_scale=jnp.ones((), dtype),
+    )
+
+
+def _prox(v, lo, hi, c, b, rho, is_hinge):
+    """Row-wise prox of ``f_j / rho_j`` at ``v``: box projection or squared-hinge prox."""
+    z_box = jnp.clip(v, lo, hi)
+    z_h = jnp.where(v + b >= 0.0, v, (rho * v - c * b) / (c + rho))
+    return jnp.where(is_hinge, z_h, z_box)
+
+
+def solve(
+    cfg: NRMPConfig, weights: NRMPWeights, problem: NRMPProblem, warm: NRMPWarm | None = None
+) -> NRMPSolution:
+    """Solves one NRMP instance with a fixed number of ADMM iterations (jit with cfg static)."""
+    T = cfg.horizon
+    n_box, n_h = _num_rows(cfg)
+    dtype = problem.s0.dtype
+    if warm is None:
+        warm = init_warm(cfg, problem)
+
+    qp = _build_qp(cfg, weights, problem)
+    if cfg.scaling_iters > 0:
+        D, E, cs = jax.tree.map(lax.stop_gradient, _ruiz(cfg, qp))
+    else:
+        D = jnp.ones((3 * T,), dtype)
+        E = jnp.ones((n_box + n_h,), dtype)
+        cs = jnp.ones((), dtype)
+
+    # Scaled problem.
+    P = cs * D[:, None] * qp.P * D[None, :]
+    q = cs * D * qp.q
+    A = E[:, None] * qp.A * D[None, :]
+    lo, hi = E * qp.lo, E * qp.hi
+    c = cs * qp.c / E**2
+    b = E * qp.b
+    is_hinge = jnp.asarray(np.arange(n_box + n_h) >= n_box)
+    rho_rows = jnp.where(is_hinge, cfg.rho * cfg.rho_hinge_factor, cfg.rho).astype(dtype)
+    sigma = jnp.asarray(cfg.sigma, dtype)
+    alpha = jnp.asarray(cfg.alpha, dtype)
+    n = 3 * T
+
+    x = warm.x / D
+    z = E * warm.z
+    y = cs * warm.y / E
+    # Keep the warm start's z feasible for the current box (bounds may have changed).
+    z = jnp.where(is_hinge, z, jnp.clip(z, lo, hi))
+
+    def residuals(x, z, y):
+        Ax = A @ x
+        Px = P @ x
+        Aty = A.T @ y
+        r_p = jnp.max(jnp.abs(Ax - z))
+        r_d = jnp.max(jnp.abs(Px + q + Aty))
+        n_p = jnp.maximum(jnp.max(jnp.abs(Ax)), jnp.max(jnp.abs(z)))
+        n_d = jnp.maximum(jnp.maximum(jnp.max(jnp.abs(Px)), jnp.max(jnp.abs(Aty))), jnp.max(jnp.abs(q)))
+        return r_p, r_d, n_p, n_d
+
+    iters_per_stage = cfg.iterations // cfg.stages
+    eye_n = jnp.eye(n, dtype=dtype)
+
+    def stage(carry, stage_idx):
+        x, z, y, rho_scale = carry
+        # OSQP's rho adaptation (not for the first stage: it keeps the warm start's rho).
+        r_p, r_d, n_p, n_d = jax.tree.map(lax.stop_gradient, residuals(x, z, y))
+        tiny = jnp.asarray(1e-10, dtype)
+        ratio = jnp.sqrt(
+            (r_p / jnp.maximum(n_p, tiny) + tiny) / (r_d / jnp.maximum(n_d, tiny) + tiny)
+        )
+        new_scale = jnp.clip(rho_scale * ratio, 1e-6 / cfg.rho, 1e6 / cfg.rho)
+        rho_scale = lax.stop_gradient(jnp.where(stage_idx > 0, new_scale, rho_scale))
+        rho = rho_rows * rho_scale
+        Kmat = P + sigma * eye_n + A.T @ (rho[:, None] * A)
+        Kinv = cho_solve(cho_factor(Kmat, lower=True), eye_n)
+        KAt = Kinv @ A.T  # (n, m)
+        Kq = Kinv @ q
+
+        def it(carry, _):
+            x, z, y = carry
+            xt = sigma * (Kinv @ x) - Kq + KAt @ (rho * z - y)
+            zt = A @ xt
+            x_new = alpha * xt + (1.0 - alpha) * x
+            v = alpha * zt + (1.0 - alpha) * z
+            z_new = _prox(v + y / rho, lo, hi, c, b, rho, is_hinge)
+            y_new = y + rho * (v - z_new)
+            return (x_new, z_new, y_new), None
+
+        (x, z, y), _ = lax.scan(it, (x, z, y), None, length=iters_per_stage, unroll=cfg.unroll)
+        return (x, z, y, rho_scale), None
+
+    (x, z, y, rho_scale), _ = lax.scan(
+        stage, (x, z, y, warm.rho_scale.astype(dtype)), jnp.arange(cfg.stages)
+    )
+
+    # Unscale.
+    x_u = D * x
+    z_u = z / E
+    y_u = E * y / cs
+    u = x_u[: 2 * T].reshape(T, 2)
+    d = x_u[2 * T :]
+    s = jnp.concatenate([problem.s0[None].astype(dtype), qp.S0 + qp.Su @ x_u[: 2 * T]], axis=0)
+
+    r_p = jnp.max(jnp.abs(qp.A @ x_u - z_u))
+    r_d = jnp.max(jnp.abs(qp.P @ x_u + qp.q + qp.A.T @ y_u))
+    Ax = qp.A[:n_box] @ x_u
+    viol = jnp.max(jnp.maximum(jnp.maximum(qp.lo[:n_box] - Ax, Ax - qp.hi[:n_box]), 0.0))
+    stats = NRMPStats(
+        iterations=jnp.asarray(cfg.iterations, jnp.int32),
+        primal_residual=r_p,
+        dual_residual=r_d,
+        objective=objective(cfg, weights, problem, s, u, d),
+        rho=rho_scale * cfg.rho,
+        constraint_violation=viol,
+    )
+    return NRMPSolution(s=s, u=u, d=d, warm=NRMPWarm(x_u, z_u, y_u, rho_scale), stats=stats)
+
+
+def objective(cfg: NRMPConfig, weights: NRMPWeights, problem: NRMPProblem, s, u, d):
+    """The NRMP objective (see the module docstring) at given ``s: (T+1,3)``, ``u: (T,2)``, ``d: (T,)``."""
+    dtype = s.dtype
+    f = lambda v: jnp.asarray(v, dtype)  # noqa: E731
+    q_s = jnp.broadcast_to(f(weights.q_s), (3,))
+    track = jnp.sum((q_s[None, :] * (s - problem.s_ref)) ** 2)
+    speed = jnp.sum((f(weights.p_u) * (u[:, 0] - problem.v_ref)) ** 2)
+    prox = 0.5 * f(weights.bk) * jnp.sum((s - problem.s_bar) ** 2)
+    dist = -f(weights.eta) * jnp.sum(d)
+    pts, lam, mu_h, w, _ = _masked_obstacles(problem)
+    gap = jnp.sum(lam * (s[1:, None, :2] - pts), axis=-1) - mu_h - d[:, None]
+    hinge = 0.5 * f(weights.rho_1) * jnp.sum(w * jnp.minimum(gap, 0.0) ** 2)
+    return track + speed + prox + dist + hinge
