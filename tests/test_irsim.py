@@ -1,0 +1,284 @@
+"""IR-SIM closed loop: scan -> world points, routes, one short episode, result schema."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mfneupan_jax.sim import irsim_env as ie
+
+pytest.importorskip("irsim")
+
+ROOT = Path(__file__).resolve().parents[1]
+WORLDS = ROOT / "configs" / "worlds"
+SHARED = ROOT.parent / "shared" / "anchors" / "irsim_worlds"
+
+
+class PurePursuit:
+    """Obstacle-blind stand-in controller: pure pursuit along the route polyline, slows at the end."""
+
+    uses_true_velocities = False
+
+    def __init__(self, speed=2.0, lookahead=1.5, w_max=3.0):
+        self.speed, self.lookahead, self.w_max = speed, lookahead, w_max
+        self.calls = []
+
+    def reset(self, pose, route_waypoints, curve_style, min_radius):
+        self.route = np.asarray(route_waypoints)[:, :2]
+        self.seg = 0
+
+    def act(self, obs):
+        self.calls.append(obs)
+        x, y, th = obs.pose
+        p = np.array([x, y])
+        # advance along the polyline while the next waypoint is within the lookahead
+        while self.seg < len(self.route) - 1 and np.linalg.norm(self.route[self.seg + 1] - p) < self.lookahead:
+            self.seg += 1
+        target = self.route[min(self.seg + 1, len(self.route) - 1)]
+        d = target - p
+        dist_end = np.linalg.norm(self.route[-1] - p)
+        alpha = math.atan2(d[1], d[0]) - th
+        alpha = (alpha + math.pi) % (2 * math.pi) - math.pi
+        v = min(self.speed, 1.5 * dist_end) * max(math.cos(alpha), 0.0)
+        w = float(np.clip(2.5 * alpha, -self.w_max, self.w_max))
+        return ie.ControlResult(np.array([v, w]), bool(dist_end < 0.1), {"stopped": False})
+
+
+# ---------------------------------------------------------------------------- scan conversion
+
+
+def test_scan_to_world_points_wall_hand_case():
+    # Robot at (1, 2) heading +30 deg, sensor mounted 0.5 m ahead, rotated by -30 deg, so the
+    # sensor looks along world +x; a wall at x = 5. Beam a hits the wall at range
+    # (5 - x_s) / cos(a) where x_s is the sensor's world x.
+    th = math.radians(30.0)
+    pose = np.array([1.0, 2.0, th])
+    offset = (0.5, 0.0, -th)
+    xs, ys = 1.0 + 0.5 * math.cos(th), 2.0 + 0.5 * math.sin(th)
+    angles = np.linspace(-math.pi / 2, math.pi / 2, 11)
+    ranges = np.where(np.abs(angles) < 1.2, (5.0 - xs) / np.cos(angles), 10.0)
+    pts, idx = ie.scan_to_world_points(ranges, angles, pose, range_max=10.0, sensor_offset=offset)
+    expected_idx = np.flatnonzero(np.abs(angles) < 1.2)
+    np.testing.assert_array_equal(idx, expected_idx)
+    np.testing.assert_allclose(pts[:, 0], 5.0, atol=1e-12)
+    np.testing.assert_allclose(pts[:, 1], ys + (5.0 - xs) * np.tan(angles[expected_idx]), atol=1e-12)
+
+
+def test_scan_to_world_points_drops_misses_and_invalid():
+    angles = np.array([-0.5, 0.0, 0.5])
+    ranges = np.array([2.0, 10.0, np.inf])
+    pts, idx = ie.scan_to_world_points(ranges, angles, np.zeros(3), range_max=10.0)
+    assert pts.shape == (1, 2) and idx.tolist() == [0]
+    pts, idx = ie.scan_to_world_points(
+        ranges, angles, np.zeros(3), 10.0, valid=np.array([False, True, True])
+    )
+    assert pts.shape == (0, 2)
+
+
+WALL_WORLD = """
+world: {width: 20, height: 20, step_time: 0.1, sample_time: 0.1, collision_mode: 'stop'}
+robot:
+  - kinematics: {name: 'diff'}
+    shape: {name: 'rectangle', length: 1.6, width: 2.0}
+    state: [1, 2, 0.4]
+    goal: [3, 2, 0]
+    sensors:
+      - {type: 'lidar2d', range_min: 0, range_max: 10, angle_range: 3.1415926, number: 100,
+         noise: False, offset: [0.5, 0.2, -0.4]}
+obstacle:
+  - number: 1
+    distribution: {name: 'manual'}
+    shape: [{name: 'rectangle', length: 1.0, width: 30}]
+    state: [[6.5, 2, 0]]
+"""
+
+
+def test_irsim_scan_lands_on_wall(tmp_path):
+    # A wall whose near face is x = 6 (rectangle centred at 6.5, 1 m thick); robot rotated, sensor
+    # offset and rotated: every converted return must lie on the face.
+    world = tmp_path / "wall.yaml"
+    world.write_text(WALL_WORLD)
+    env = ie.make_env(world, seed=0)
+    try:
+        pose, pts, vel = ie._observe(env)
+        assert len(pts) > 30
+        np.testing.assert_allclose(pts[:, 0], 6.0, atol=1e-9)
+        np.testing.assert_allclose(vel, 0.0)
+        # the sensor looks along world +x (0.4 - 0.4 = 0): returns are symmetric around its y
+        ys = 2.0 + 0.5 * math.sin(0.4) + 0.2 * math.cos(0.4)
+        assert abs(np.median(pts[:, 1]) - ys) < 0.2
+    finally:
+        env.end(0)
+
+
+def test_irsim_true_point_velocities_dynamic_world():
+    # dyna_non_obs: omni movers. Every point lies on an obstacle surface and carries that
+    # obstacle's world-frame velocity.
+    import shapely
+
+    world = SHARED / "dyna_non_obs" / "env.yaml"
+    if not world.is_file():
+        pytest.skip("shared reference worlds not available")
+    env = ie.make_env(world, seed=1)
+    try:
+        moving = 0
+        for _ in range(30):
+            _, pts, vel = ie._observe(env)
+            if len(pts):
+                own = ie._point_owner(env, pts)
+                geoms = np.asarray([env.obstacle_list[k].geometry for k in own], dtype=object)
+                assert np.max(shapely.distance(shapely.points(pts), geoms)) < 1e-6
+                true_v = np.stack([env.obstacle_list[k].velocity_xy.reshape(2) for k in own])
+                np.testing.assert_allclose(vel, true_v, atol=1e-12)
+                moving += int(np.sum(np.linalg.norm(vel, axis=1) > 0.05))
+            env.step(np.array([[1.0], [0.2]]))
+        assert moving > 0
+    finally:
+        env.end(0)
+
+
+# ---------------------------------------------------------------------------- routes and worlds
+
+
+def test_load_route_reference_format(tmp_path):
+    f = tmp_path / "route.yaml"
+    f.write_text(
+        "receding: 10\nipath:\n  waypoints: [[23, 30, -1.57], [41, 28, -1], [30, 38, 2]]\n"
+        "  curve_style: 'dubins'\n  min_radius: 3.0\n  loop: False\n"
+    )
+    r = ie.load_route(f)
+    assert r.waypoints.shape == (3, 3) and r.curve_style == "dubins" and r.min_radius == 3.0
+    full = ie.build_route(np.array([10.0, 42.0, 1.57]), None, r)
+    assert full.waypoints.shape == (4, 3) and full.waypoints[0].tolist() == [10.0, 42.0, 1.57]
+    # a first waypoint equal to the start is not repeated
+    same = ie.build_route(np.array([23.0, 30.0, 0.0]), None, r)
+    assert same.waypoints.shape == (3, 3)
+    # without a route: start -> goal
+    sg = ie.build_route(np.zeros(3), np.array([5.0, 1.0, 0.3]), None)
+    assert sg.waypoints.tolist() == [[0, 0, 0], [5, 1, 0.3]] and sg.curve_style == "line"
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("ipath: {curve_style: line}\n")
+    with pytest.raises(ValueError, match="waypoints"):
+        ie.load_route(bad)
+    with pytest.raises(ValueError, match="curve_style"):
+        ie.Route(np.zeros((2, 3)), "spline")
+
+
+def test_shared_dyna_obs_route_is_a_100m_loop():
+    f = SHARED / "dyna_obs" / "reference_planner.yaml"
+    if not f.is_file():
+        pytest.skip("shared reference worlds not available")
+    full = ie.build_route(np.array([10.0, 42.0, 1.57]), None, ie.load_route(f))
+    length = np.sum(np.linalg.norm(np.diff(full.waypoints[:, :2], axis=0), axis=1))
+    assert full.waypoints.shape == (6, 3) and 90.0 < length < 120.0
+
+
+def test_resolve_world_names_and_paths():
+    assert ie.resolve_world("small", WORLDS) == (WORLDS / "small.yaml").resolve()
+    assert ie.resolve_world(str(WORLDS / "corridor.yaml"), WORLDS).name == "corridor.yaml"
+    with pytest.raises(FileNotFoundError, match="random_static"):
+        ie.resolve_world("no_such_world", WORLDS)
+
+
+@pytest.mark.parametrize("name", sorted(p.stem for p in WORLDS.glob("*.yaml")))
+def test_shipped_worlds_build(name):
+    env = ie.make_env(WORLDS / f"{name}.yaml", seed=0)
+    try:
+        assert env.robot.lidar.number == 100 and env.robot.lidar.range_max == 10
+        assert np.isclose(env.robot.lidar.angle_range, math.pi, atol=1e-6)
+        assert ie._clearance(env) > 1.0  # nothing spawns on the robot
+        env.step(np.zeros((2, 1)))
+    finally:
+        env.end(0)
+
+
+# ---------------------------------------------------------------------------- episodes
+
+
+def _check_schema(report):
+    assert set(report) >= {"episodes", "summary"}
+    for ep in report["episodes"]:
+        for key, typ in [
+            ("seed", int), ("success", bool), ("collision", bool), ("steps", int),
+            ("path_length_m", float), ("min_clearance_m", float),
+            ("step_ms_median", float), ("step_ms_p95", float),
+        ]:
+            assert isinstance(ep[key], typ), (key, ep[key])
+        assert "_step_ms" not in ep
+    s = report["summary"]
+    for key in ["episodes", "success", "success_rate", "collision", "timeout",
+                "path_length_m_median_of_successes", "step_ms_median", "step_ms_p95"]:
+        assert key in s
+    json.dumps(report)  # JSON-serializable
+
+
+def test_short_episode_standin_controller_succeeds():
+    ctrl = PurePursuit(speed=3.0)
+    report = ie.run_episodes(
+        WORLDS / "small.yaml", lambda: ctrl, seeds=[0, 1], settings=ie.EpisodeSettings(max_steps=60)
+    )
+    _check_schema(report)
+    for ep in report["episodes"]:
+        assert ep["success"] and not ep["collision"], ep
+        assert 7.9 < ep["path_length_m"] < 8.5
+        assert ep["final_distance_m"] < 0.1
+        # obstacles beside the route: clearance is the exact polygon-to-shape distance
+        assert 1.0 < ep["min_clearance_m"] < 3.3
+    assert report["summary"]["success"] == 2 and report["summary"]["success_rate"] == 1.0
+    # the controller saw world-frame points (the obstacles beside the route) and no velocities
+    seen = np.concatenate([o.points for o in ctrl.calls])
+    assert len(seen) > 0 and np.all(np.abs(seen[:, 1]) > 2.0)
+    assert all(o.velocities is None for o in ctrl.calls)
+    assert [o.step_index for o in ctrl.calls[:3]] == [0, 1, 2]
+    txt = ie.format_table(report)
+    assert "success 2/2" in txt
+
+
+def test_collision_fails_and_ends_episode(tmp_path):
+    # drive straight into the wall: stop mode freezes the robot, the episode ends as a collision
+    world = tmp_path / "wall.yaml"
+    world.write_text(WALL_WORLD)
+    route = ie.Route(np.array([[12.0, 2.0, 0.0]]), "line")
+    ep = ie.run_episode(world, PurePursuit(speed=3.0, lookahead=0.5), 0, route,
+                        ie.EpisodeSettings(max_steps=200))
+    assert ep["collision"] and not ep["success"] and not ep["timeout"]
+    assert ep["steps"] < 60 and ep["min_clearance_m"] == 0.0
+
+
+def test_true_velocity_hook_and_metrics():
+    class Oracle(PurePursuit):
+        uses_true_velocities = True
+
+        def act(self, obs):
+            res = super().act(obs)
+            n = len(obs.points)
+            return ie.ControlResult(
+                res.action, res.arrived,
+                {"point_velocities": obs.velocities + 0.1, "point_track_ids": np.zeros(n, int)},
+            )
+
+    world = SHARED / "dyna_non_obs" / "env.yaml"
+    if not world.is_file():
+        pytest.skip("shared reference worlds not available")
+    ctrl = Oracle(speed=1.0)
+    ep = ie.run_episode(world, ctrl, 1, None, ie.EpisodeSettings(max_steps=30))
+    assert any(len(o.points) for o in ctrl.calls)
+    assert all(o.velocities is not None and o.velocities.shape == o.points.shape for o in ctrl.calls)
+    assert ep["velocity_rmse_mps"] == pytest.approx(0.1 * math.sqrt(2), rel=1e-6)
+    assert ep["id_switches"] == 0
+
+
+def test_controller_registry():
+    assert {"neupan", "neupan_gtvel"} <= set(ie.CONTROLLERS)
+    ie.register_controller("_test_pp", lambda cfg, robot: PurePursuit(**cfg))
+    c = ie.make_controller("_test_pp", {"speed": 1.0}, None)
+    assert isinstance(c, ie.Controller) and c.speed == 1.0
+    ie.register_controller("_test_lazy", "no_such_module_xyz:factory")
+    with pytest.raises(ImportError, match="no_such_module_xyz"):
+        ie.make_controller("_test_lazy", {}, None)
+    with pytest.raises(KeyError, match="registered"):
+        ie.make_controller("_nope", {}, None)
