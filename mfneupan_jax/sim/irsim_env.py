@@ -219,7 +219,6 @@ class PlannerController:
             obs.pose,
             obs.points,
             velocities=obs.velocities if self.uses_true_velocities else None,
-            step_index=obs.step_index,
         )
         extra = {
             "stopped": bool(out.stopped),

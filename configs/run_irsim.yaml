@@ -1,0 +1,23 @@
+# Closed loop in IR-SIM:
+#   python eval/run_irsim.py world=PATH_OR_NAME planner=neupan episodes=10 max_steps=1000 out=FILE.json
+# world: a path to an IR-SIM YAML or the name of a shipped world in configs/worlds/
+#        (corridor, random_static, random_dynamic, small).
+# route: optional YAML with ipath.waypoints / ipath.curve_style (the reference_planner.yaml
+#        format); the robot follows start -> waypoints. Without it: start -> the world's goal.
+defaults:
+  - planner: neupan
+  - robot: diff
+  - _self_
+
+world: corridor
+route: null
+episodes: 10
+seed_start: 0          # seeds seed_start .. seed_start + episodes - 1
+max_steps: 1000
+arrive_threshold: 0.1  # success radius around the route end (m), the reference's
+out: null              # JSON path; default <hydra run dir>/irsim_<world>_<planner>.json (+ .csv)
+save_gif: false        # off-screen rendering, one GIF per episode next to the JSON
+record_trajectory: false
+controller: null       # registry name; null = the planner group choice (neupan, neupan_gtvel, ...)
+progress_bar: true
+log_level: ERROR       # IR-SIM's own logger

@@ -1,0 +1,122 @@
+"""Closed-loop evaluation in IR-SIM (headless), one episode per seed.
+
+    python eval/run_irsim.py world=corridor planner=neupan episodes=10 max_steps=1000 out=results/c.json
+    python eval/run_irsim.py world=../shared/anchors/irsim_worlds/dyna_obs/env.yaml \
+        route=../shared/anchors/irsim_worlds/dyna_obs/reference_planner.yaml planner=neupan_gtvel
+    python eval/run_irsim.py world=small episodes=1 save_gif=true
+
+Writes a JSON {"episodes", "summary", "settings"} and a CSV beside it, and prints a table.
+Relative paths are resolved against the directory you launched from.
+"""
+
+from __future__ import annotations
+
+import os
+
+# One XLA/BLAS thread: set before jax/numpy are imported (see STACK_NOTES). An explicit
+# environment setting wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+import csv  # noqa: E402
+import json  # noqa: E402
+import logging  # noqa: E402
+import pathlib  # noqa: E402
+import platform  # noqa: E402
+
+import hydra  # noqa: E402
+from hydra.core.hydra_config import HydraConfig  # noqa: E402
+from hydra.utils import get_original_cwd  # noqa: E402
+from omegaconf import DictConfig, OmegaConf  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from mfneupan_jax.sim import irsim_env as sim  # noqa: E402
+
+log = logging.getLogger(__name__)
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _abs(path: str) -> pathlib.Path:
+    p = pathlib.Path(path).expanduser()
+    return p if p.is_absolute() else pathlib.Path(get_original_cwd()) / p
+
+
+@hydra.main(version_base=None, config_path="../configs", config_name="run_irsim")
+def main(cfg: DictConfig) -> dict:
+    raw = OmegaConf.to_container(cfg, resolve=True)
+    choices = HydraConfig.get().runtime.choices
+    name = raw["controller"] or choices.get("planner")
+    world_arg = str(raw["world"])
+    world = sim.resolve_world(
+        _abs(world_arg) if _abs(world_arg).is_file() else world_arg, ROOT / "configs" / "worlds"
+    )
+    route = sim.load_route(_abs(raw["route"])) if raw["route"] else None
+    world_tag = world.parent.name if world.stem == "env" else world.stem
+    out = _abs(raw["out"]) if raw["out"] else pathlib.Path(HydraConfig.get().runtime.output_dir) / (
+        f"irsim_{world_tag}_{name}.json"
+    )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    settings = sim.EpisodeSettings(
+        max_steps=int(raw["max_steps"]),
+        arrive_threshold=float(raw["arrive_threshold"]),
+        save_gif=bool(raw["save_gif"]),
+        gif_dir=str(out.parent) if raw["save_gif"] else None,
+        record_trajectory=bool(raw["record_trajectory"]),
+        log_level=str(raw["log_level"]),
+    )
+    seeds = list(range(int(raw["seed_start"]), int(raw["seed_start"]) + int(raw["episodes"])))
+
+    bar = tqdm(total=len(seeds), desc=f"{world_tag}/{name}", unit="ep", disable=not raw["progress_bar"])
+    steps = tqdm(total=settings.max_steps, unit="step", leave=False, disable=not raw["progress_bar"])
+
+    def on_step(t: int) -> None:
+        steps.update(t - steps.n)
+
+    def on_episode(ep: dict) -> None:
+        bar.update(1)
+        bar.set_postfix(seed=ep["seed"], ok=ep["success"], coll=ep["collision"], steps=ep["steps"])
+        steps.reset()
+
+    report = sim.run_episodes(
+        world,
+        lambda: sim.make_controller(name, raw["planner"], raw["robot"]),
+        seeds,
+        route,
+        settings,
+        on_episode=on_episode,
+        on_step=on_step,
+    )
+    steps.close()
+    bar.close()
+
+    import irsim  # noqa: PLC0415 - already imported by the run
+    import jax  # noqa: PLC0415
+
+    report["settings"] = {
+        "world": str(world),
+        "route": str(_abs(raw["route"])) if raw["route"] else None,
+        "controller": name,
+        "seeds": seeds,
+        "max_steps": settings.max_steps,
+        "arrive_threshold": settings.arrive_threshold,
+        "planner": raw["planner"],
+        "robot": raw["robot"],
+        "versions": {"ir-sim": irsim.__version__, "jax": jax.__version__, "python": platform.python_version()},
+        "machine": platform.machine(),
+        "xla_flags": os.environ.get("XLA_FLAGS"),
+        "step_ms": "wall time of controller.act() per step (includes jit compile on the first call)",
+    }
+    out.write_text(json.dumps(report, indent=1))
+    header, rows = sim.table_rows(report)
+    with open(out.with_suffix(".csv"), "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        w.writerows(rows)
+    print(sim.format_table(report))
+    print(f"wrote {out} and {out.with_suffix('.csv')}")
+    return report["summary"]
+
+
+if __name__ == "__main__":
+    main()
