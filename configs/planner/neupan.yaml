@@ -1,0 +1,41 @@
+# The single-frame planner (NeuPAN equivalent): keys mirror mfneupan_jax.planner.PlannerConfig,
+# plus `weights` (PlannerWeights) and `checkpoint` (DUNE checkpoint directory; null = shipped).
+# Defaults follow the reference's dynamic world for the diff robot.
+receding: 10
+step_time: 0.1
+ref_speed: 4.0
+max_speed: [8.0, 3.0]
+max_reverse_speed: 1.0      # the lidar sees only the front: reversing stays slow
+max_accel: [8.0, 3.0]
+dune_max_num: 100
+nrmp_max_num: 10
+max_input_points: 512
+iter_num: 2
+iter_threshold: 0.1
+arrive_threshold: 0.1
+arrive_progress_margin: 1.0
+path_interval: 0.1
+path_max_points: 4096
+path_window: 40
+ref_decel: 2.0
+approach_radius: 1.0
+collision_threshold: 0.1
+escape_speed: 0.5
+v_filter: 0.0
+w_clip: 3.0
+nrmp_iterations: 200
+nrmp_stages: 4
+nrmp_rho: 0.1
+nrmp_rho_hinge_factor: 1.0
+nrmp_sigma: 1.0e-6
+nrmp_alpha: 1.6
+nrmp_scaling_iters: 10
+weights:
+  q_s: 0.4
+  p_u: 0.4
+  eta: 15.0
+  d_max: 1.0
+  d_min: 0.1
+  rho_1: 400.0
+  bk: 0.1
+checkpoint: null

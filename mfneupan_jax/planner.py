@@ -1,0 +1,770 @@
+"""The planner: reference path + PAN (DUNE <-> NRMP alternation) + output policy, one jitted step.
+
+Notation
+--------
+Frames: inputs and outputs are in the *world frame*; DUNE sees points in the *robot frame* at a
+nominal pose, ``q = R(th)^T (o - p)``. Shapes: ``T`` horizon (``receding``), ``N`` padded input
+points (``max_input_points``), ``N_d = dune_max_num`` points kept for DUNE, ``K = nrmp_max_num``
+points per horizon step given to NRMP, ``E`` robot edges.
+
+* ``pose: (3,)`` ``[x, y, th]``; ``points: (N, 2)`` with ``mask: (N,)``; optional
+  ``velocities: (N, 2)`` (world, m/s), ``point_weights: (N,)``, ``step_index: (N,)`` int
+  (``-1``: the point constrains every horizon step; ``j in 1..T``: only step ``j``).
+* Nominal trajectory ``s_bar: (T+1, 3)``, ``u_bar: (T, 2)``; reference ``s_ref: (T+1, 3)``,
+  ``v_ref: (T,)``.
+
+One control step (:func:`step`)
+-------------------------------
+1. *Inputs*: non-finite points (or velocities, weights) are masked out and zeroed before any
+   arithmetic. If more than ``N_d`` points are valid, every ``ceil(n / N_d)``-th valid point (in
+   input order, i.e. lidar angle order) is kept: uniform downsampling to at most ``N_d``.
+2. *Reference* (:mod:`mfneupan_jax.path`): progress along the route, ``s_ref``, ``v_ref`` (which
+   ramps to 0 at the route end).
+3. *Warm start*: the previous NRMP controls shifted by one step (last one repeated) are the
+   nominal controls; the nominal states are their rollout through the nonlinear unicycle from the
+   current pose. The ADMM state is shifted the same way.
+4. *PAN*, ``iter_num`` iterations (``lax.fori_loop``): move each point to ``o + t dt v`` for
+   ``t = 0..T``, transform to the robot frame at ``s_bar_t`` and run DUNE on the whole
+   ``(T+1, N_d, 2)`` batch; for ``t = 1..T`` keep the ``K`` points of smallest estimated distance
+   (``lax.top_k``; invalid points have distance ``+inf`` and are masked), with
+   ``lambda = -R(th_bar_t) G^T mu`` and ``mu^T h``; solve NRMP; the new nominal is the rollout of
+   the NRMP controls. If the nominal moved less than ``iter_threshold`` (max over ``k`` of
+   ``||s_new_k - s_bar_k||``), the remaining iterations are masked out (their result is discarded).
+5. *Output policy*: ``v_out = a v_prev + (1 - a) v*`` (``a = v_filter``, 0 disables), ``w`` clipped
+   to ``+-w_clip``, then the stop policy below. The executed action is ``u_prev`` of the next
+   NRMP solve.
+
+Stop / escape policy (replaces the reference's "output zero below 0.1 m", which freezes the
+robot in front of movers and deadlocks in static worlds):
+
+* Arrived (within ``arrive_threshold`` of the route end): command ``[0, 0]``, ``stopped = True``.
+* Danger (DUNE clearance at the current pose ``< collision_threshold``): the robot keeps
+  planning. The NRMP action with ``|v|`` capped to ``escape_speed`` is executed if the predicted
+  clearance after one step (points moved by ``dt v``) is not smaller than the current one;
+  otherwise the candidate among ``{(+-escape_speed, 0), (0, +-w_clip), (0, 0)}`` with the largest
+  predicted clearance is executed. ``stopped`` is True only when that choice is ``(0, 0)``, and the
+  next step plans again from scratch: there is no latched freeze.
+* Otherwise the post-processed NRMP action. Reversing is limited to ``max_reverse_speed`` (the NRMP
+  lower speed bound), well below the forward limit, because the lidar does not see behind.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from typing import Any, Mapping, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from mfneupan_jax import nrmp as nrmp_lib
+from mfneupan_jax import path as path_lib
+from mfneupan_jax.config import ConfigError, from_dict
+from mfneupan_jax.dune import DuneParams, dune_mu, load_dune
+from mfneupan_jax.robot import Robot, make_robot, rollout, rotation, unicycle_step
+
+__all__ = [
+    "PlannerConfig",
+    "PlannerWeights",
+    "PlannerParams",
+    "PlannerState",
+    "PlannerStats",
+    "PlannerOutput",
+    "make_path",
+    "init_state",
+    "step",
+    "step_jit",
+    "Planner",
+]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerConfig:
+    """Static planner settings (hashable: a static argument of ``jax.jit``).
+
+    Defaults follow the reference's dynamic world for the diff robot.
+
+    Attributes:
+      receding: horizon ``T`` (control steps).
+      step_time: ``dt`` in seconds.
+      ref_speed: reference speed along the path (m/s).
+      max_speed: ``[v, w]`` upper bounds; ``-max_speed[1]`` is the lower bound of ``w``.
+      max_reverse_speed: lower bound of ``v`` is ``-max_reverse_speed`` (>= 0).
+      max_accel: ``[a_v, a_w]``; per-step rate limit ``max_accel * dt``.
+      dune_max_num: ``N_d``, points kept for DUNE (uniform downsampling beyond).
+      nrmp_max_num: ``K``, points per horizon step in NRMP.
+      max_input_points: ``N``, static padded input size of :class:`Planner` (more are decimated).
+      iter_num: PAN iterations (static).
+      iter_threshold: early stop when the nominal moves less than this (see module docstring).
+      arrive_threshold: arrival distance to the route end (m).
+      arrive_progress_margin: arrival also needs the progress within this arc length of the end.
+      path_interval: route sampling interval (m).
+      path_max_points: static number of route samples (a longer route is an error).
+      path_window: samples searched ahead of the progress for the nearest path point.
+      ref_decel: deceleration (m/s^2) of the ``v_ref`` ramp at the route end.
+      approach_radius: remaining arc length (m) below which reference headings point at the end.
+      collision_threshold: clearance (m) below which the escape policy runs.
+      escape_speed: speed cap (m/s) while in danger.
+      v_filter: low-pass coefficient ``a`` on ``v`` in ``[0, 1)``; 0 disables.
+      w_clip: ``|w|`` clip of the output (rad/s).
+      nrmp_*: solver options of :class:`mfneupan_jax.nrmp.NRMPConfig`.
+    """
+
+    receding: int = 10
+    step_time: float = 0.1
+    ref_speed: float = 4.0
+    max_speed: tuple[float, float] = (8.0, 3.0)
+    max_reverse_speed: float = 1.0
+    max_accel: tuple[float, float] = (8.0, 3.0)
+    dune_max_num: int = 100
+    nrmp_max_num: int = 10
+    max_input_points: int = 512
+    iter_num: int = 2
+    iter_threshold: float = 0.1
+    arrive_threshold: float = 0.1
+    arrive_progress_margin: float = 1.0
+    path_interval: float = 0.1
+    path_max_points: int = 4096
+    path_window: int = 40
+    ref_decel: float = 2.0
+    approach_radius: float = 1.0
+    collision_threshold: float = 0.1
+    escape_speed: float = 0.5
+    v_filter: float = 0.0
+    w_clip: float = 3.0
+    nrmp_iterations: int = 200
+    nrmp_stages: int = 4
+    nrmp_rho: float = 0.1
+    nrmp_rho_hinge_factor: float = 1.0
+    nrmp_sigma: float = 1e-6
+    nrmp_alpha: float = 1.6
+    nrmp_scaling_iters: int = 10
+
+    def __post_init__(self):
+        if self.receding < 1 or self.step_time <= 0:
+            raise ValueError("receding must be >= 1 and step_time > 0")
+        if self.max_reverse_speed < 0 or min(self.max_speed) <= 0 or min(self.max_accel) <= 0:
+            raise ValueError("max_speed and max_accel must be positive, max_reverse_speed >= 0")
+        if self.dune_max_num < 1 or self.nrmp_max_num < 1 or self.max_input_points < 1:
+            raise ValueError("dune_max_num, nrmp_max_num and max_input_points must be >= 1")
+        if self.nrmp_max_num > self.dune_max_num:
+            raise ValueError("nrmp_max_num must not exceed dune_max_num")
+        if self.iter_num < 1:
+            raise ValueError(f"iter_num must be >= 1, got {self.iter_num}")
+        if not 0.0 <= self.v_filter < 1.0:
+            raise ValueError(f"v_filter must lie in [0, 1), got {self.v_filter}")
+        if self.path_window < 1 or self.path_max_points < 2 or self.path_interval <= 0:
+            raise ValueError("path_window >= 1, path_max_points >= 2 and path_interval > 0 needed")
+        if self.ref_speed < 0 or self.ref_decel <= 0 or self.escape_speed < 0 or self.w_clip < 0:
+            raise ValueError("ref_speed, escape_speed, w_clip must be >= 0 and ref_decel > 0")
+        self.nrmp_config  # validates the solver options
+
+    @property
+    def nrmp_config(self) -> nrmp_lib.NRMPConfig:
+        return nrmp_lib.NRMPConfig(
+            horizon=self.receding,
+            dt=self.step_time,
+            max_points=self.nrmp_max_num,
+            u_min=(-float(self.max_reverse_speed), -float(self.max_speed[1])),
+            u_max=(float(self.max_speed[0]), float(self.max_speed[1])),
+            a_max=(float(self.max_accel[0]), float(self.max_accel[1])),
+            iterations=self.nrmp_iterations,
+            stages=self.nrmp_stages,
+            rho=self.nrmp_rho,
+            rho_hinge_factor=self.nrmp_rho_hinge_factor,
+            sigma=self.nrmp_sigma,
+            alpha=self.nrmp_alpha,
+            scaling_iters=self.nrmp_scaling_iters,
+        )
+
+
+class PlannerWeights(NamedTuple):
+    """Differentiable NRMP weights (a pytree)."""
+
+    q_s: jax.Array | float = 0.4
+    p_u: jax.Array | float = 0.4
+    eta: jax.Array | float = 15.0
+    d_max: jax.Array | float = 1.0
+    d_min: jax.Array | float = 0.1
+    rho_1: jax.Array | float = 400.0
+    bk: jax.Array | float = 0.1
+
+    def nrmp(self) -> nrmp_lib.NRMPWeights:
+        return nrmp_lib.NRMPWeights(
+            q_s=self.q_s, p_u=self.p_u, eta=self.eta, rho_1=self.rho_1,
+            d_min=self.d_min, d_max=self.d_max, bk=self.bk,
+        )
+
+
+class PlannerParams(NamedTuple):
+    """Everything differentiable: NRMP weights and the DUNE network (with the robot's G, h)."""
+
+    weights: PlannerWeights
+    dune: DuneParams
+
+
+class PlannerState(NamedTuple):
+    """Carried between control steps (a pytree; batch it with ``vmap``).
+
+    Attributes:
+      path: the route.
+      progress: ``()`` arc length reached along the route.
+      u_bar: ``(T, 2)`` last NRMP controls (shifted by one at the next step).
+      s_bar: ``(T+1, 3)`` last optimal states (for display).
+      warm: NRMP ADMM state of the last solve.
+      last_action: ``(2,)`` the last executed ``[v, w]``.
+      step_count: ``()`` int32 number of steps taken.
+    """
+
+    path: path_lib.RefPath
+    progress: jax.Array
+    u_bar: jax.Array
+    s_bar: jax.Array
+    warm: nrmp_lib.NRMPWarm
+    last_action: jax.Array
+    step_count: jax.Array
+
+
+class PlannerStats(NamedTuple):
+    """Status of one step, as data."""
+
+    nrmp: nrmp_lib.NRMPStats
+    pan_iterations: jax.Array  # int32, PAN iterations whose result was kept
+    pan_change: jax.Array  # nominal change of the last iteration run (m)
+    num_points: jax.Array  # int32, valid input points
+    num_dune_points: jax.Array  # int32, valid points after downsampling
+    danger: jax.Array  # bool, clearance < collision_threshold
+    escape: jax.Array  # bool, the NRMP action was replaced by an escape candidate
+    progress: jax.Array  # arc length along the route
+    remaining: jax.Array  # remaining arc length
+    dist_to_end: jax.Array  # distance to the route end
+    lateral: jax.Array  # distance to the path
+
+
+class PlannerOutput(NamedTuple):
+    """Result of :func:`step` (a fresh pytree every call).
+
+    Attributes:
+      action: ``(2,)`` the command ``[v, w]`` to execute.
+      state: the next :class:`PlannerState`.
+      opt_states: ``(T+1, 3)`` rollout of the optimal controls from the current pose.
+      opt_controls: ``(T, 2)`` optimal controls.
+      ref_states: ``(T+1, 3)``; ref_speeds: ``(T,)``.
+      min_distance: ``()`` minimum DUNE clearance at the current pose (``inf`` without points).
+      arrived: ``()`` bool; stopped: ``()`` bool, the command is a stop (arrival or no safe move).
+      stats: :class:`PlannerStats`.
+    """
+
+    action: jax.Array
+    state: PlannerState
+    opt_states: jax.Array
+    opt_controls: jax.Array
+    ref_states: jax.Array
+    ref_speeds: jax.Array
+    min_distance: jax.Array
+    arrived: jax.Array
+    stopped: jax.Array
+    stats: PlannerStats
+
+
+# --------------------------------------------------------------------------------------------
+# Path and state
+# --------------------------------------------------------------------------------------------
+
+
+def make_path(
+    cfg: PlannerConfig, waypoints, curve_style: str = "line", min_radius: float = 4.0, start=None
+) -> path_lib.RefPath:
+    """The route through ``waypoints`` (``(M, 3)``), sampled as ``cfg`` says (numpy, outside jit)."""
+    return path_lib.make_path(
+        waypoints, curve_style=curve_style, min_radius=min_radius, interval=cfg.path_interval,
+        max_points=cfg.path_max_points, start=start,
+    )
+
+
+def _reference(cfg: PlannerConfig, path, pose, progress):
+    return path_lib.reference(
+        path, pose, progress, horizon=cfg.receding, dt=cfg.step_time, ref_speed=cfg.ref_speed,
+        window=cfg.path_window, ref_decel=cfg.ref_decel, approach_radius=cfg.approach_radius,
+    )
+
+
+def _zero_problem(cfg: PlannerConfig, dtype) -> nrmp_lib.NRMPProblem:
+    T, K = cfg.receding, cfg.nrmp_max_num
+    z = lambda *s: jnp.zeros(s, dtype)  # noqa: E731
+    return nrmp_lib.NRMPProblem(
+        s0=z(3), s_bar=z(T + 1, 3), u_bar=z(T, 2), s_ref=z(T + 1, 3), v_ref=z(T), u_prev=z(2),
+        points=z(T, K, 2), lam=z(T, K, 2), mu_h=z(T, K), weights=z(T, K),
+        mask=jnp.zeros((T, K), bool),
+    )
+
+
+def init_state(cfg: PlannerConfig, path: path_lib.RefPath, pose, velocity=None) -> PlannerState:
+    """A fresh state at ``pose`` (jittable). The first nominal follows the reference speeds.
+
+    Args:
+      velocity: optional current ``[v, w]`` of the robot (default at rest).
+    """
+    pose = jnp.asarray(pose, path.points.dtype)
+    dtype = pose.dtype
+    T, dt = cfg.receding, cfg.step_time
+    ref = _reference(cfg, path, pose, jnp.zeros((), dtype))
+    dth = jnp.diff(ref.s_ref[:, 2])
+    w = jnp.clip(dth / dt, -cfg.max_speed[1], cfg.max_speed[1])
+    v = jnp.clip(ref.v_ref, -cfg.max_reverse_speed, cfg.max_speed[0])
+    u_bar = jnp.stack([v, w], axis=-1).astype(dtype)
+    last = jnp.zeros((2,), dtype) if velocity is None else jnp.asarray(velocity, dtype)
+    return PlannerState(
+        path=path,
+        progress=jnp.zeros((), dtype),
+        u_bar=u_bar,
+        s_bar=rollout(pose, u_bar, dt),
+        warm=nrmp_lib.init_warm(cfg.nrmp_config, _zero_problem(cfg, dtype)),
+        last_action=last,
+        step_count=jnp.zeros((), jnp.int32),
+    )
+
+
+def _shift_steps(x, T: int):
+    """Shifts a ``(T * c,)`` per-step block by one step, repeating the last step."""
+    c = x.shape[0] // T
+    y = x.reshape(T, c)
+    return jnp.concatenate([y[1:], y[-1:]], axis=0).reshape(-1)
+
+
+def _shift_warm(cfg: PlannerConfig, warm: nrmp_lib.NRMPWarm) -> nrmp_lib.NRMPWarm:
+    """Shifts the ADMM state by one horizon step.
+
+    Layout (see :mod:`mfneupan_jax.nrmp`): ``x = [u (2T), d (T)]``; rows ``[u box (2T), rates (2T),
+    d box (T), hinge (T K)]``, each ordered by horizon step.
+    """
+    T, K = cfg.receding, cfg.nrmp_max_num
+    sizes = (2 * T, 2 * T, T, T * K)
+    if warm.z.shape[0] != sum(sizes) or warm.x.shape[0] != 3 * T:
+        return warm  # unknown layout: keep it unshifted
+
+    def rows(v):
+        parts, i = [], 0
+        for n in sizes:
+            parts.append(_shift_steps(v[i : i + n], T))
+            i += n
+        return jnp.concatenate(parts)
+
+    x = jnp.concatenate([_shift_steps(warm.x[: 2 * T], T), _shift_steps(warm.x[2 * T :], T)])
+    return nrmp_lib.NRMPWarm(x=x, z=rows(warm.z), y=rows(warm.y), rho_scale=warm.rho_scale)
+
+
+# --------------------------------------------------------------------------------------------
+# The step
+# --------------------------------------------------------------------------------------------
+
+
+def _downsample(valid, n_keep: int):
+    """Indices ``(n_keep,)`` of at most ``n_keep`` valid entries, uniform in input order."""
+    n = jnp.sum(valid.astype(jnp.int32))
+    rank = jnp.cumsum(valid.astype(jnp.int32)) - 1
+    stride = jnp.maximum(1, (n + n_keep - 1) // n_keep)
+    keep = valid & (rank % stride == 0)
+    score = jnp.where(keep, -rank, jnp.iinfo(jnp.int32).min).astype(jnp.float32)
+    _, idx = lax.top_k(score, n_keep)
+    return idx, keep[idx]
+
+
+def _to_robot_frame(world, s_bar):
+    """``world: (T+1, N, 2)`` -> robot frame at each ``s_bar_t``: ``R_t^T (o - p_t)``."""
+    R = rotation(s_bar[:, 2])  # (T+1, 2, 2)
+    return jnp.einsum("tji,tnj->tni", R, world - s_bar[:, None, :2])
+
+
+def _min_clearance(dune: DuneParams, poses, pts, valid):
+    """Minimum DUNE distance over valid ``pts: (N, 2)`` for each of ``poses: (C, 3)`` -> ``(C,)``."""
+    world = jnp.broadcast_to(pts[None], (poses.shape[0],) + pts.shape)
+    q = _to_robot_frame(world, poses)
+    mu = dune_mu(dune, q)
+    dist = jnp.sum(mu * (q @ dune.G.T - dune.h[None, None, :]), axis=-1)
+    dist = jnp.where(valid[None, :] & jnp.isfinite(dist), dist, jnp.inf)
+    return jnp.min(dist, axis=-1)
+
+
+def step(
+    params: PlannerParams,
+    cfg: PlannerConfig,
+    state: PlannerState,
+    pose,
+    points,
+    mask,
+    velocities=None,
+    point_weights=None,
+    step_index=None,
+) -> PlannerOutput:
+    """One control step (pure; jit with ``cfg`` static). See the module docstring.
+
+    Args:
+      params: weights and DUNE.
+      cfg: static configuration.
+      state: from :func:`init_state` or the previous output.
+      pose: ``(3,)`` current pose (world).
+      points: ``(N, 2)`` world obstacle points; mask: ``(N,)`` bool, False = padding.
+      velocities: optional ``(N, 2)`` point velocities (world, m/s).
+      point_weights: optional ``(N,)`` multipliers of each point's NRMP penalty (default 1).
+      step_index: optional ``(N,)`` int: ``-1`` every horizon step, ``j`` only step ``j``.
+    """
+    T, dt = cfg.receding, cfg.step_time
+    ncfg = cfg.nrmp_config
+    dune = params.dune
+    dtype = state.path.points.dtype
+    pose = jnp.asarray(pose, dtype)
+    points = jnp.asarray(points, dtype)
+    N = points.shape[0]
+    valid = jnp.asarray(mask, bool) & jnp.all(jnp.isfinite(points), axis=-1)
+    vel = jnp.zeros((N, 2), dtype) if velocities is None else jnp.asarray(velocities, dtype)
+    pw = jnp.ones((N,), dtype) if point_weights is None else jnp.asarray(point_weights, dtype)
+    sidx = (
+        jnp.full((N,), -1, jnp.int32) if step_index is None else jnp.asarray(step_index, jnp.int32)
+    )
+    valid = valid & jnp.all(jnp.isfinite(vel), axis=-1) & jnp.isfinite(pw)
+    points = jnp.where(valid[:, None], points, 0.0)
+    vel = jnp.where(valid[:, None], vel, 0.0)
+    pw = jnp.where(valid, pw, 0.0)
+
+    # 1. Downsample to N_d.
+    n_d = min(cfg.dune_max_num, N)
+    idx, d_valid = _downsample(valid, n_d)
+    pts, vel, pw, sidx = points[idx], vel[idx], pw[idx], sidx[idx]
+    K = cfg.nrmp_max_num
+    k_sel = min(K, n_d)
+
+    # 2. Reference.
+    ref = _reference(cfg, state.path, pose, state.progress)
+
+    # 3. Warm start.
+    u_bar = jnp.concatenate([state.u_bar[1:], state.u_bar[-1:]], axis=0)
+    s_bar = rollout(pose, u_bar, dt)
+    warm = _shift_warm(cfg, state.warm)
+
+    t_idx = jnp.arange(T + 1, dtype=jnp.int32)
+    world = pts[None] + (t_idx.astype(dtype) * dt)[:, None, None] * vel[None]  # (T+1, N_d, 2)
+    # Which point constrains which step (t = 0 is the current pose: current points only).
+    step_valid = d_valid[None, :] & (
+        ((sidx[None, :] == -1) & (t_idx[:, None] >= 0)) | (sidx[None, :] == t_idx[:, None])
+    )
+    step_valid = step_valid.at[0].set(d_valid & (sidx == -1))
+    weights = params.weights.nrmp()
+
+    def features(s_bar):
+        q = _to_robot_frame(world, s_bar)
+        mu = dune_mu(dune, q)  # (T+1, N_d, E)
+        dist = jnp.sum(mu * (q @ dune.G.T - dune.h[None, None, :]), axis=-1)
+        dist = jnp.where(step_valid & jnp.isfinite(dist), dist, jnp.inf)
+        return mu, dist
+
+    def problem_for(s_bar, u_bar, mu, dist):
+        d = dist[1:]
+        neg, sel = lax.top_k(-d, k_sel)  # (T, k_sel)
+        sel_mask = jnp.isfinite(neg)
+        gather = lambda a: jnp.take_along_axis(a, sel.reshape(sel.shape + (1,) * (a.ndim - 2)), axis=1)  # noqa: E731
+        o = gather(world[1:])  # (T, k, 2)
+        m = gather(mu[1:])  # (T, k, E)
+        R = rotation(s_bar[1:, 2])  # (T, 2, 2)
+        lam = -jnp.einsum("tij,tkj->tki", R, m @ dune.G)
+        mu_h = m @ dune.h
+        w = jnp.take_along_axis(jnp.broadcast_to(pw[None], (T, n_d)), sel, axis=1)
+        if k_sel < K:
+            padw = ((0, 0), (0, K - k_sel))
+            o = jnp.pad(o, padw + ((0, 0),))
+            lam = jnp.pad(lam, padw + ((0, 0),))
+            mu_h, w = jnp.pad(mu_h, padw), jnp.pad(w, padw)
+            sel_mask = jnp.pad(sel_mask, padw)
+        o = jnp.where(sel_mask[..., None], o, 0.0)
+        lam = jnp.where(sel_mask[..., None], lam, 0.0)
+        mu_h = jnp.where(sel_mask, mu_h, 0.0)
+        return nrmp_lib.NRMPProblem(
+            s0=pose, s_bar=s_bar, u_bar=u_bar, s_ref=ref.s_ref, v_ref=ref.v_ref,
+            u_prev=state.last_action.astype(dtype), points=o, lam=lam, mu_h=mu_h,
+            weights=jnp.where(sel_mask, w, 0.0), mask=sel_mask,
+        )
+
+    # 4. PAN.
+    mu0, dist0 = features(s_bar)
+    min_distance = jnp.min(dist0[0])
+    sol0 = nrmp_lib.solve(ncfg, weights, problem_for(s_bar, u_bar, mu0, dist0), warm)
+    s_new = rollout(pose, sol0.u, dt)
+    change0 = jnp.max(jnp.linalg.norm(s_new - s_bar, axis=-1))
+
+    def pan_iter(_, carry):
+        def run(carry):
+            s_cur, sol, _, used, _ = carry
+            mu, dist = features(s_cur)
+            new_sol = nrmp_lib.solve(ncfg, weights, problem_for(s_cur, sol.u, mu, dist), sol.warm)
+            s_nxt = rollout(pose, new_sol.u, dt)
+            ch = jnp.max(jnp.linalg.norm(s_nxt - s_cur, axis=-1))
+            return s_nxt, new_sol, ch < cfg.iter_threshold, used + 1, ch
+
+        # Early stop as a mask: once converged, later iterations keep the previous result. (Under
+        # vmap this cond is a select; unbatched it also skips the work.)
+        return lax.cond(carry[2], lambda c: c, run, carry)
+
+    carry = (s_new, sol0, change0 < cfg.iter_threshold, jnp.ones((), jnp.int32), change0)
+    s_opt, sol, _, used, change = lax.fori_loop(0, cfg.iter_num - 1, pan_iter, carry)
+
+    # 5. Output policy.
+    u_star = sol.u[0]
+    a = cfg.v_filter
+    v_out = a * state.last_action[0] + (1.0 - a) * u_star[0]
+    w_out = jnp.clip(u_star[1], -cfg.w_clip, cfg.w_clip)
+    action = jnp.stack([v_out, w_out]).astype(dtype)
+
+    is_arrived = path_lib.arrived(
+        state.path, pose, ref.progress, cfg.arrive_threshold, cfg.arrive_progress_margin
+    )
+    danger = min_distance < cfg.collision_threshold
+    next_valid = step_valid[1]
+
+    def escape(action):
+        capped = action.at[0].set(jnp.clip(action[0], -cfg.escape_speed, cfg.escape_speed))
+        e, wc = cfg.escape_speed, cfg.w_clip
+        cands = jnp.stack(
+            [capped, jnp.array([e, 0.0]), jnp.array([-e, 0.0]), jnp.array([0.0, wc]),
+             jnp.array([0.0, -wc]), jnp.zeros((2,))]
+        ).astype(dtype)
+        nxt = unicycle_step(jnp.broadcast_to(pose, (cands.shape[0], 3)), cands, dt)
+        clear = _min_clearance(dune, nxt, world[1], next_valid)
+        ok = clear[0] >= min_distance
+        best = jnp.argmax(clear[1:]) + 1
+        choice = jnp.where(ok, 0, best)
+        return cands[choice], choice > 0, choice == cands.shape[0] - 1
+
+    action, escaped, stop_now = lax.cond(
+        danger & ~is_arrived, escape, lambda a: (a, jnp.array(False), jnp.array(False)), action
+    )
+    action = jnp.where(is_arrived, jnp.zeros_like(action), action)
+    stopped = is_arrived | stop_now
+
+    new_state = PlannerState(
+        path=state.path,
+        progress=ref.progress,
+        u_bar=sol.u,
+        s_bar=s_opt,
+        warm=sol.warm,
+        last_action=action,
+        step_count=state.step_count + 1,
+    )
+    stats = PlannerStats(
+        nrmp=sol.stats,
+        pan_iterations=used,
+        pan_change=change,
+        num_points=jnp.sum(valid.astype(jnp.int32)),
+        num_dune_points=jnp.sum(d_valid.astype(jnp.int32)),
+        danger=danger,
+        escape=escaped,
+        progress=ref.progress,
+        remaining=ref.remaining,
+        dist_to_end=ref.dist_to_end,
+        lateral=ref.lateral,
+    )
+    return PlannerOutput(
+        action=action,
+        state=new_state,
+        opt_states=s_opt,
+        opt_controls=sol.u,
+        ref_states=ref.s_ref,
+        ref_speeds=ref.v_ref,
+        min_distance=min_distance,
+        arrived=is_arrived,
+        stopped=stopped,
+        stats=stats,
+    )
+
+
+step_jit = jax.jit(step, static_argnums=(1,))
+"""``jax.jit(step)`` with ``cfg`` static (one compile per config and input size)."""
+
+
+# --------------------------------------------------------------------------------------------
+# Convenience class for scripts
+# --------------------------------------------------------------------------------------------
+
+_ROBOT_KEYS = ("vertices", "length", "width")
+
+
+def _robot_from_dict(robot_cfg: Mapping[str, Any]) -> Robot:
+    unknown = sorted(set(robot_cfg) - set(_ROBOT_KEYS))
+    if unknown:
+        raise ConfigError(f"robot: unknown key(s) {unknown}; valid keys are {list(_ROBOT_KEYS)}")
+    return make_robot(**{k: robot_cfg.get(k) for k in _ROBOT_KEYS})
+
+
+def _same_polygon(robot: Robot, G, h) -> bool:
+    G, h = np.asarray(G, np.float64), np.asarray(h, np.float64)
+    return G.shape == robot.G.shape and np.allclose(G, robot.G, atol=1e-4) and np.allclose(
+        h, robot.h, atol=1e-4
+    )
+
+
+class Planner:
+    """Thin stateful wrapper around the jitted :func:`step` for scripts (numpy in).
+
+    Inputs are validated here (clear ``ValueError``s), non-finite points are dropped, and the
+    points are padded to ``cfg.max_input_points`` so the jitted step never recompiles when their
+    number changes (more points than that are uniformly decimated).
+    """
+
+    def __init__(
+        self,
+        cfg: PlannerConfig = PlannerConfig(),
+        robot: Robot | None = None,
+        weights: PlannerWeights | None = None,
+        dune: DuneParams | None = None,
+        checkpoint=None,
+    ):
+        self.cfg = cfg
+        meta: dict = {}
+        if dune is None:
+            dune, meta = load_dune(checkpoint)
+        if robot is None:
+            robot = make_robot(length=1.6, width=2.0)
+            if "robot" in meta:
+                ckpt_robot = make_robot(vertices=meta["robot"]["vertices"])
+                if not _same_polygon(robot, ckpt_robot.G, ckpt_robot.h):
+                    robot = ckpt_robot
+        if not _same_polygon(robot, dune.G, dune.h):
+            raise ValueError(
+                f"the DUNE model was trained for another robot polygon than {robot.vertices}; "
+                "train a checkpoint for this robot with `python train/train_dune.py robot=...`"
+            )
+        self.robot = robot
+        self.params = PlannerParams(weights=weights or PlannerWeights(), dune=dune)
+        self.path: path_lib.RefPath | None = None
+        self.state: PlannerState | None = None
+
+    @classmethod
+    def from_dict(
+        cls, planner_cfg: Mapping[str, Any], robot_cfg: Mapping[str, Any] | None = None,
+        checkpoint=None,
+    ) -> "Planner":
+        """Builds a planner from plain mappings (e.g. resolved hydra groups), strict keys.
+
+        ``planner_cfg`` holds :class:`PlannerConfig` keys plus optional ``weights``
+        (:class:`PlannerWeights` keys) and ``checkpoint`` (a DUNE checkpoint directory, ``None`` =
+        the shipped default; the ``checkpoint`` argument overrides it).
+        """
+        d = dict(planner_cfg)
+        w = dict(d.pop("weights", None) or {})
+        ckpt = d.pop("checkpoint", None)
+        if checkpoint is not None:
+            ckpt = checkpoint
+        cfg = from_dict(PlannerConfig, d)
+        unknown = sorted(set(w) - set(PlannerWeights._fields))
+        if unknown:
+            raise ConfigError(
+                f"weights: unknown key(s) {unknown}; valid keys are {list(PlannerWeights._fields)}"
+            )
+        weights = PlannerWeights(**{k: _as_weight(v) for k, v in w.items()})
+        robot = None if robot_cfg is None else _robot_from_dict(robot_cfg)
+        return cls(cfg, robot=robot, weights=weights, checkpoint=ckpt)
+
+    def set_path(self, waypoints, curve_style: str = "line", min_radius: float = 4.0, pose=None):
+        """Sets the route through ``waypoints`` ``(M, 3)``.
+
+        With ``pose``, the route starts at ``pose`` (prepended) and the planner is reset there;
+        otherwise the state is created at the first :meth:`step` (or by :meth:`reset`).
+        """
+        start = None if pose is None else _check_pose(pose)
+        self.path = make_path(self.cfg, waypoints, curve_style, min_radius, start=start)
+        self.state = None
+        if pose is not None:
+            self.reset(pose)
+
+    def reset(self, pose) -> None:
+        """Restarts at ``pose`` on the current route (progress 0, robot at rest)."""
+        if self.path is None:
+            raise ValueError("set_path() must be called before reset()")
+        self.state = init_state(self.cfg, self.path, jnp.asarray(_check_pose(pose), jnp.float32))
+
+    def step(self, pose, points=None, velocities=None, point_weights=None, step_index=None):
+        """One control step; returns the :class:`PlannerOutput` (jax arrays) and keeps the state.
+
+        Args:
+          pose: ``(3,)`` world pose.
+          points: ``(N, 2)`` world points (``None`` or empty: none); non-finite rows are dropped.
+          velocities: optional ``(N, 2)``; point_weights: optional ``(N,)``; step_index:
+            optional ``(N,)`` ints in ``{-1, 1..T}``.
+
+        Raises:
+          ValueError: no path, non-finite pose, wrong shapes, bad step indices.
+        """
+        if self.path is None:
+            raise ValueError("set_path() must be called before step()")
+        pose = _check_pose(pose)
+        cfg = self.cfg
+        if points is None:
+            points = np.zeros((0, 2))
+        pts = np.asarray(points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 2:
+            if pts.size == 0:
+                pts = pts.reshape(0, 2)
+            else:
+                raise ValueError(f"points must have shape (N, 2), got {pts.shape}")
+        n = pts.shape[0]
+        vel = _optional(velocities, (n, 2), "velocities", np.float64, 0.0)
+        pw = _optional(point_weights, (n,), "point_weights", np.float64, 1.0)
+        sidx = _optional(step_index, (n,), "step_index", None, -1)
+        if sidx.size and not np.all(np.equal(np.mod(sidx, 1), 0)):
+            raise ValueError("step_index must hold integers")
+        sidx = sidx.astype(np.int64)
+        if np.any((sidx < -1) | (sidx == 0) | (sidx > cfg.receding)):
+            raise ValueError(f"step_index values must be -1 or in 1..{cfg.receding}")
+        if np.any(pw[np.isfinite(pw)] < 0):
+            raise ValueError("point_weights must be >= 0")
+        keep = np.all(np.isfinite(pts), axis=1) & np.all(np.isfinite(vel), axis=1) & np.isfinite(pw)
+        pts, vel, pw, sidx = pts[keep], vel[keep], pw[keep], sidx[keep]
+        m = cfg.max_input_points
+        if pts.shape[0] > m:
+            sel = np.linspace(0, pts.shape[0] - 1, m).round().astype(np.int64)
+            logger.debug("decimating %d points to max_input_points=%d", pts.shape[0], m)
+            pts, vel, pw, sidx = pts[sel], vel[sel], pw[sel], sidx[sel]
+        k = pts.shape[0]
+        P = np.zeros((m, 2), np.float32)
+        V = np.zeros((m, 2), np.float32)
+        W = np.ones((m,), np.float32)
+        S = np.full((m,), -1, np.int32)
+        M = np.zeros((m,), bool)
+        P[:k], V[:k], W[:k], S[:k], M[:k] = pts, vel, pw, sidx, True
+        if self.state is None:
+            self.reset(pose)
+        out = step_jit(
+            self.params, cfg, self.state, jnp.asarray(pose, jnp.float32), P, M, V, W, S
+        )
+        self.state = out.state
+        return out
+
+
+def _as_weight(v):
+    if isinstance(v, (list, tuple)):
+        return tuple(float(x) for x in v)
+    return float(v)
+
+
+def _check_pose(pose) -> np.ndarray:
+    p = np.asarray(pose, dtype=np.float64).reshape(-1) if np.size(pose) == 3 else None
+    if p is None:
+        raise ValueError(f"pose must be [x, y, theta] (3 values), got shape {np.shape(pose)}")
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"pose contains NaN or inf: {p}")
+    return p
+
+
+def _optional(x, shape, name, dtype, fill):
+    if x is None:
+        return np.full(shape, fill, dtype=dtype or np.int64)
+    a = np.asarray(x, dtype=dtype) if dtype is not None else np.asarray(x)
+    if a.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {a.shape}")
+    if dtype is None and a.size and not np.issubdtype(a.dtype, np.number):
+        raise ValueError(f"{name} must be numeric")
+    return a
