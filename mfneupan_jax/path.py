@@ -245,12 +245,12 @@ def route_length(waypoints, curve_style: str = "line", min_radius: float = 4.0) 
     return float(sum(p[1] for p in _primitives(wp, curve_style, float(min_radius))))
 
 
-def _check_waypoints(waypoints, curve_style: str) -> np.ndarray:
+def _check_waypoints(waypoints, curve_style: str, min_count: int = 2) -> np.ndarray:
     wp = np.asarray(waypoints, dtype=np.float64)
     if wp.ndim != 2 or wp.shape[1] not in (2, 3):
         raise ValueError(f"waypoints must have shape (M, 3) (or (M, 2) for lines), got {wp.shape}")
-    if wp.shape[0] < 2:
-        raise ValueError(f"a route needs at least 2 waypoints, got {wp.shape[0]}")
+    if wp.shape[0] < min_count:
+        raise ValueError(f"a route needs at least 2 poses, got {wp.shape[0]} waypoint(s)")
     if not np.all(np.isfinite(wp)):
         raise ValueError("waypoints contain NaN or inf")
     if curve_style not in ("line", "dubins"):
@@ -289,7 +289,7 @@ def make_path(
         raise ValueError(f"interval must be positive, got {interval}")
     if not min_radius > 0:
         raise ValueError(f"min_radius must be positive, got {min_radius}")
-    wp = _check_waypoints(waypoints, curve_style)
+    wp = _check_waypoints(waypoints, curve_style, 1 if start is not None else 2)
     if start is not None:
         st = np.asarray(start, dtype=np.float64).reshape(-1)
         if st.shape != (3,) or not np.all(np.isfinite(st)):
