@@ -1,0 +1,16 @@
+# Latency benchmark: `python eval/bench_latency.py out=results/bench.json`
+defaults:
+  - planner: neupan
+  - robot: diff
+  - train: dune
+  - _self_
+
+out: null            # JSON path; default <hydra run dir>/bench_latency.json
+checkpoint: null     # DUNE checkpoint directory; null = the shipped default
+num_points: 100      # obstacle points per step
+repeats: 300         # timed calls per measurement (after warm-up)
+warmup: 20
+batches: [1, 64, 512]
+batch_repeats: 10    # timed calls per throughput batch size
+perception: true     # also time perception + prediction (scan and 3-D cloud)
+train_dune: true     # also train DUNE with train/dune and report time and accuracy

@@ -1,0 +1,258 @@
+"""Latency and throughput benchmark of the planner (not a test): writes JSON and prints a table.
+
+    python eval/bench_latency.py out=results/bench.json
+    python eval/bench_latency.py train_dune=false perception=false   # planner numbers only
+
+Measured after warm-up with XLA and BLAS on one CPU thread (set below before jax is imported;
+an explicit environment setting wins):
+  planner_step_ms    one ``Planner.step`` call (numpy in, action out) with ``num_points`` obstacle points
+  pure_step_ms       the jitted pure ``planner.step`` alone (no Python padding/validation)
+  dune_forward_ms    DUNE on the (T+1, dune_max_num, 2) batch the planner evaluates per PAN iteration
+  nrmp_solve_ms      one NRMP solve at the planner's sizes
+  compile_s          jit lowering + compilation of the planner step
+  throughput         vmapped steps per second at each batch size
+  dune_train         training time and validation accuracy of DUNE with configs/train/dune.yaml
+  perception_ms / perception_3d_ms   per-frame perception + prediction (100-beam scan / 3-D cloud)
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+
+import json  # noqa: E402
+import logging  # noqa: E402
+import pathlib  # noqa: E402
+import platform  # noqa: E402
+import time  # noqa: E402
+
+import hydra  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from hydra.utils import get_original_cwd  # noqa: E402
+from omegaconf import DictConfig, OmegaConf  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from mfneupan_jax import nrmp as nrmp_lib  # noqa: E402
+from mfneupan_jax import planner as planner_lib  # noqa: E402
+from mfneupan_jax.config import from_dict  # noqa: E402
+from mfneupan_jax.dune import DuneConfig, DuneTrainConfig, dune_mu, evaluate_dune, train_dune  # noqa: E402
+from mfneupan_jax.robot import make_robot, rotation  # noqa: E402
+
+log = logging.getLogger(__name__)
+
+
+def _stats(samples_s) -> dict:
+    a = np.asarray(samples_s) * 1e3
+    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "n": int(a.size)}
+
+
+def _time(fn, repeats: int, warmup: int) -> dict:
+    for _ in range(warmup):
+        jax.block_until_ready(fn())
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        out.append(time.perf_counter() - t0)
+    return _stats(out)
+
+
+def scene(num_points: int, seed: int = 0):
+    """A straight 30 m route along +x and ``num_points`` obstacle points in clusters ahead of it."""
+    rng = np.random.default_rng(seed)
+    waypoints = np.array([[0.0, 0.0, 0.0], [30.0, 0.0, 0.0]])
+    centres = rng.uniform([3.0, -4.0], [10.0, 4.0], size=(max(1, num_points // 20), 2))
+    pts = centres[rng.integers(0, len(centres), num_points)] + rng.normal(0, 0.3, (num_points, 2))
+    return waypoints, pts
+
+
+def bench_planner(planner: planner_lib.Planner, num_points: int, repeats: int, warmup: int) -> dict:
+    cfg = planner.cfg
+    dt = cfg.step_time
+    waypoints, pts = scene(num_points)
+    pose = np.array([0.0, 0.0, 0.0])
+    planner.set_path(waypoints, "line", pose=pose)
+
+    # Compile time of the pure step at the class's padded input size.
+    m = cfg.max_input_points
+    P = np.zeros((m, 2), np.float32)
+    M = np.zeros((m,), bool)
+    P[:num_points], M[:num_points] = pts, True
+    V = np.zeros((m, 2), np.float32)
+    W = np.ones((m,), np.float32)
+    S = np.full((m,), -1, np.int32)
+    args = (planner.params, cfg, planner.state, jnp.asarray(pose, jnp.float32), P, M, V, W, S)
+    t0 = time.perf_counter()
+    jax.jit(planner_lib.step, static_argnums=(1,)).lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+
+    # Closed loop on the unicycle so every call is a real, warm-started control step.
+    sim = {"pose": pose.copy()}
+
+    def class_step():
+        out = planner.step(sim["pose"], pts)
+        v, w = np.asarray(out.action, np.float64)
+        x, y, th = sim["pose"]
+        sim["pose"] = np.array([x + dt * v * np.cos(th), y + dt * v * np.sin(th), th + dt * w])
+        if bool(out.arrived) or sim["pose"][0] > 25.0:
+            sim["pose"] = pose.copy()
+            planner.reset(pose)
+        return v
+
+    step_ms = _time(class_step, repeats, warmup)
+    pure = lambda: planner_lib.step_jit(*args).action  # noqa: E731
+    pure_ms = _time(pure, repeats, warmup)
+
+    # DUNE forward on the batch PAN evaluates per iteration.
+    T, nd = cfg.receding, cfg.dune_max_num
+    q = jnp.asarray(np.random.default_rng(1).uniform(-10, 10, (T + 1, nd, 2)), jnp.float32)
+    dune_fn = jax.jit(dune_mu)
+    dune_ms = _time(lambda: dune_fn(planner.params.dune, q), repeats, warmup)
+
+    # One NRMP solve with the problem the planner built for this scene.
+    ncfg = cfg.nrmp_config
+    problem = nrmp_problem(planner, pose, pts)
+    solve = jax.jit(nrmp_lib.solve, static_argnums=(0,))
+    w = planner.params.weights.nrmp()
+    nrmp_ms = _time(lambda: solve(ncfg, w, problem).u, repeats, warmup)
+    sol = solve(ncfg, w, problem)
+    return {
+        "planner_step_ms": step_ms,
+        "pure_step_ms": pure_ms,
+        "dune_forward_ms": dune_ms,
+        "nrmp_solve_ms": nrmp_ms,
+        "nrmp_primal_residual": float(sol.stats.primal_residual),
+        "compile_s": compile_s,
+    }
+
+
+def nrmp_problem(planner: planner_lib.Planner, pose, pts) -> nrmp_lib.NRMPProblem:
+    """The NRMP problem of the first PAN iteration for ``pts`` at ``pose`` (built like the planner)."""
+    cfg, dune = planner.cfg, planner.params.dune
+    T, K, dt = cfg.receding, cfg.nrmp_max_num, cfg.step_time
+    state = planner.state
+    ref = planner_lib._reference(cfg, state.path, jnp.asarray(pose, jnp.float32), state.progress)
+    s_bar, u_bar = state.s_bar, state.u_bar
+    world = jnp.broadcast_to(jnp.asarray(pts, jnp.float32)[None], (T, len(pts), 2))
+    R = rotation(s_bar[1:, 2])
+    q = jnp.einsum("tji,tnj->tni", R, world - s_bar[1:, None, :2])
+    mu = dune_mu(dune, q)
+    dist = jnp.sum(mu * (q @ dune.G.T - dune.h[None, None, :]), axis=-1)
+    _, sel = jax.lax.top_k(-dist, K)
+    o = jnp.take_along_axis(world, sel[..., None], axis=1)
+    m = jnp.take_along_axis(mu, sel[..., None], axis=1)
+    lam = -jnp.einsum("tij,tkj->tki", R, m @ dune.G)
+    return nrmp_lib.NRMPProblem(
+        s0=jnp.asarray(pose, jnp.float32), s_bar=s_bar, u_bar=u_bar, s_ref=ref.s_ref,
+        v_ref=ref.v_ref, u_prev=jnp.zeros((2,), jnp.float32), points=o, lam=lam, mu_h=m @ dune.h,
+        weights=jnp.ones((T, K), jnp.float32), mask=jnp.ones((T, K), bool),
+    )
+
+
+def bench_throughput(planner: planner_lib.Planner, num_points: int, batches, repeats: int) -> list:
+    cfg = planner.cfg
+    waypoints, pts = scene(num_points)
+    planner.set_path(waypoints, "line", pose=np.zeros(3))
+    m = cfg.max_input_points
+    P = np.zeros((m, 2), np.float32)
+    M = np.zeros((m,), bool)
+    P[:num_points], M[:num_points] = pts, True
+    batched = jax.jit(
+        jax.vmap(planner_lib.step, in_axes=(None, None, 0, 0, None, None)), static_argnums=(1,)
+    )
+    rows = []
+    for b in tqdm(batches, desc="throughput", leave=False):
+        rng = np.random.default_rng(b)
+        poses = np.zeros((b, 3), np.float32)
+        poses[:, 1] = rng.uniform(-0.5, 0.5, b)
+        poses[:, 2] = rng.uniform(-0.3, 0.3, b)
+        states = jax.vmap(lambda p: planner_lib.init_state(cfg, planner.path, p))(jnp.asarray(poses))
+        fn = lambda: batched(planner.params, cfg, states, jnp.asarray(poses), P, M).action  # noqa: E731
+        t = _time(fn, max(3, repeats), 2)
+        rows.append({"batch": int(b), "steps_per_s": float(b / (t["median"] * 1e-3)),
+                     "batch_ms_median": t["median"]})
+    return rows
+
+
+def bench_dune_train(raw: dict) -> dict:
+    net_cfg = from_dict(DuneConfig, raw["train"]["net"])
+    fit_cfg = from_dict(DuneTrainConfig, raw["train"]["fit"])
+    robot = make_robot(**raw["robot"])
+    bar = tqdm(total=fit_cfg.steps, desc="DUNE training", unit="step", leave=False)
+    t0 = time.perf_counter()
+    params, info = train_dune(robot, net_cfg, fit_cfg, progress=lambda s, _: bar.update(s - bar.n))
+    seconds = time.perf_counter() - t0
+    bar.close()
+    metrics = evaluate_dune(params, robot, num_points=fit_cfg.val_points, seed=fit_cfg.val_seed)
+    keys = ("val_distance_mae_m", "val_distance_mae_within_3m_m", "val_distance_p95_m",
+            "val_distance_max_m", "overestimate_fraction", "max_overestimate_m")
+    out = {"seconds": seconds, "train_seconds_reported": info.get("train_seconds")}
+    out.update({k: float(metrics[k]) for k in keys if k in metrics})
+    return out
+
+
+def bench_perception(raw: dict) -> dict:
+    try:
+        from mfneupan_jax.multiframe import bench_perception as run
+    except ImportError as e:  # perception not available in this build
+        log.warning("perception benchmark skipped: %s", e)
+        return {}
+    return run(repeats=raw["repeats"], warmup=raw["warmup"])
+
+
+def _table(res: dict) -> str:
+    rows = [("planner step (Planner.step)", res["planner_step_ms"]),
+            ("planner step (pure, jitted)", res["pure_step_ms"]),
+            ("DUNE forward", res["dune_forward_ms"]),
+            ("NRMP solve", res["nrmp_solve_ms"])]
+    for k in ("perception_ms", "perception_3d_ms"):
+        if k in res:
+            rows.append((k.replace("_ms", "").replace("_", " "), res[k]))
+    lines = [f"{'what':32s} {'median ms':>10s} {'p95 ms':>10s}"]
+    lines += [f"{n:32s} {r['median']:10.3f} {r['p95']:10.3f}" for n, r in rows]
+    lines.append(f"{'jit compile (s)':32s} {res['compile_s']:10.2f}")
+    for t in res["throughput"]:
+        lines.append(f"{'throughput batch ' + str(t['batch']):32s} {t['steps_per_s']:10.0f} steps/s")
+    if res.get("dune_train"):
+        d = res["dune_train"]
+        lines.append(
+            f"DUNE training {d['seconds']:.1f} s: MAE {d['val_distance_mae_m'] * 1e3:.2f} mm, "
+            f"<=3 m {d['val_distance_mae_within_3m_m'] * 1e3:.2f} mm, p95 "
+            f"{d['val_distance_p95_m'] * 1e3:.2f} mm, max {d['val_distance_max_m'] * 1e3:.1f} mm"
+        )
+    return "\n".join(lines)
+
+
+@hydra.main(version_base=None, config_path="../configs", config_name="bench_latency")
+def main(cfg: DictConfig) -> dict:
+    raw = OmegaConf.to_container(cfg, resolve=True)
+    planner = planner_lib.Planner.from_dict(raw["planner"], raw["robot"], checkpoint=raw["checkpoint"])
+    res = bench_planner(planner, raw["num_points"], raw["repeats"], raw["warmup"])
+    res["throughput"] = bench_throughput(planner, raw["num_points"], raw["batches"], raw["batch_repeats"])
+    if raw["perception"]:
+        res.update(bench_perception(raw))
+    res["dune_train"] = bench_dune_train(raw) if raw["train_dune"] else None
+    res["settings"] = {
+        "num_points": raw["num_points"], "repeats": raw["repeats"], "warmup": raw["warmup"],
+        "planner": raw["planner"], "robot": raw["robot"],
+        "xla_flags": os.environ.get("XLA_FLAGS"), "openblas_num_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
+        "jax": jax.__version__, "backend": jax.default_backend(), "machine": platform.machine(),
+        "processor": platform.processor(), "cpu_count": os.cpu_count(),
+    }
+    out = raw["out"] or str(pathlib.Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir) / "bench_latency.json")
+    out = pathlib.Path(out)
+    if not out.is_absolute():
+        out = pathlib.Path(get_original_cwd()) / out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(res, indent=1))
+    print(_table(res))
+    print(f"wrote {out}")
+    return res
+
+
+if __name__ == "__main__":
+    main()
