@@ -1,0 +1,480 @@
+"""The multi-frame point set (current + history + predicted points) and the MfNeuPAN controller.
+
+Notation
+--------
+World frame throughout. From one :func:`mfneupan_jax.perception.perceive` frame: current points
+``(M, 2)`` with velocities, history points ``(H M, 2)`` (advanced to the current time); from
+:func:`mfneupan_jax.prediction.predict` on the ``S = max_sources`` moving current points nearest
+the robot: virtual points ``(S, N, 2)`` for steps ``j = 1..N``.
+
+Multi-frame set (:func:`assemble`), ``P = max_points`` entries padded with a mask, the ``P``
+candidates nearest the robot:
+
+* ``weights``: ``w = 1 + weight_beta ||v||`` for moving points (speed above the prediction
+  threshold), ``1`` for static ones; virtual points of step ``j`` get ``w weight_decay^j``.
+* ``step_index`` (the planner's convention: ``-1`` = every horizon step, ``j`` = only step ``j``):
+
+  - ``union`` (the paper): every point, virtual ones included, constrains every step (``-1``).
+  - ``time_indexed``: the virtual point of step ``j`` constrains horizon step ``j`` only
+    (``j > horizon`` is dropped); current and history points constrain every step.
+
+* ``source``: 0 current, 1 history, 2 virtual.
+
+The planner receives zero point velocities (the motion is in the virtual points) unless
+``planner_velocities`` is set. :func:`perceive_predict` is the pure perception + prediction +
+assembly step; :class:`MfNeuPAN` runs it and the planner step in one jitted call from raw points
+only -- the simulator's true velocities never enter it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from typing import Any, Mapping, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from mfneupan_jax import perception as perception_lib
+from mfneupan_jax import prediction as prediction_lib
+from mfneupan_jax.config import ConfigError, from_dict
+from mfneupan_jax.perception import PerceptionConfig, PerceptionOutput, PerceptionState
+from mfneupan_jax.prediction import Prediction, PredictionConfig
+
+__all__ = [
+    "MultiFrameConfig",
+    "MultiFrameSet",
+    "assemble",
+    "perceive_predict",
+    "bench_perception",
+    "MfNeuPAN",
+    "MfNeuPANController",
+    "irsim_controller",
+]
+
+logger = logging.getLogger(__name__)
+
+_MODES = ("union", "time_indexed")
+
+
+@dataclasses.dataclass(frozen=True)
+class MultiFrameConfig:
+    """Static settings of the multi-frame set.
+
+    Attributes:
+      mode: ``union`` or ``time_indexed`` (module docstring).
+      use_history: include the history frames.
+      max_sources: ``S``, moving points (nearest the robot) that get virtual points.
+      max_points: ``P``, size of the set (nearest the robot); keep it ``<=`` the planner's
+        ``dune_max_num`` so the planner does not decimate it.
+      horizon: planner horizon ``T`` (``time_indexed`` drops virtual steps beyond it).
+      weight_beta: ``beta`` of ``w = 1 + beta ||v||``.
+      weight_decay: per-step factor of virtual point weights.
+      planner_velocities: also hand the estimated velocities to the planner (it then moves
+        every point by ``t dt v`` at horizon step ``t``); off by default.
+      max_input_points: static padded raw input size of :class:`MfNeuPAN` (more are subsampled).
+    """
+
+    mode: str = "union"
+    use_history: bool = True
+    max_sources: int = 32
+    max_points: int = 100
+    horizon: int = 10
+    weight_beta: float = 0.5
+    weight_decay: float = 1.0
+    planner_velocities: bool = False
+    max_input_points: int = 256
+
+    def __post_init__(self):
+        if self.mode not in _MODES:
+            raise ValueError(f"MultiFrameConfig.mode must be one of {_MODES}, got {self.mode!r}")
+        for name in ("max_sources", "max_points", "horizon", "max_input_points"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"MultiFrameConfig.{name} must be >= 1")
+        if self.weight_beta < 0 or self.weight_decay <= 0:
+            raise ValueError("MultiFrameConfig: weight_beta >= 0 and weight_decay > 0 needed")
+
+
+class MultiFrameSet(NamedTuple):
+    points: jax.Array  # (P, 2) world
+    velocities: jax.Array  # (P, 2)
+    weights: jax.Array  # (P,)
+    step_index: jax.Array  # (P,) int32, -1 every step, j only step j
+    mask: jax.Array  # (P,) bool
+    source: jax.Array  # (P,) int32: 0 current, 1 history, 2 virtual
+    num_candidates: jax.Array  # () int32 valid candidates before the nearest-P cap
+
+
+def _speed(v):
+    return jnp.sqrt(jnp.sum(v * v, axis=-1))
+
+
+def assemble(cfg: MultiFrameConfig, qcfg: PredictionConfig, per: PerceptionOutput,
+             pred: Prediction, pose) -> MultiFrameSet:
+    """Builds the multi-frame set (module docstring) from one perception output and prediction."""
+    thr = qcfg.speed_threshold
+
+    def base_weight(v):
+        s = _speed(v)
+        return jnp.where(s > thr, 1.0 + cfg.weight_beta * s, 1.0)
+
+    pts = [per.points]
+    vel = [per.velocities]
+    msk = [per.mask]
+    w = [base_weight(per.velocities)]
+    sidx = [jnp.full(per.mask.shape, -1, jnp.int32)]
+    src = [jnp.zeros(per.mask.shape, jnp.int32)]
+    if cfg.use_history and per.history_mask.shape[0] > 0:
+        pts.append(per.history_points)
+        vel.append(per.history_velocities)
+        msk.append(per.history_mask)
+        w.append(base_weight(per.history_velocities))
+        sidx.append(jnp.full(per.history_mask.shape, -1, jnp.int32))
+        src.append(jnp.ones(per.history_mask.shape, jnp.int32))
+    S, N = pred.mask.shape
+    step = pred.step.reshape(S * N)
+    vmask = pred.mask.reshape(S * N)
+    if cfg.mode == "time_indexed":
+        vmask = vmask & (step <= cfg.horizon)
+        vstep = jnp.where(vmask, step, -1)
+    else:
+        vstep = jnp.full((S * N,), -1, jnp.int32)
+    pv = pred.velocities.reshape(S * N, 2)
+    pts.append(pred.points.reshape(S * N, 2))
+    vel.append(pv)
+    msk.append(vmask)
+    w.append(base_weight(pv) * jnp.power(jnp.float32(cfg.weight_decay), step.astype(jnp.float32)))
+    sidx.append(vstep.astype(jnp.int32))
+    src.append(jnp.full((S * N,), 2, jnp.int32))
+
+    pts, vel, msk = jnp.concatenate(pts), jnp.concatenate(vel), jnp.concatenate(msk)
+    w, sidx, src = jnp.concatenate(w), jnp.concatenate(sidx), jnp.concatenate(src)
+    rel = pts - pose[None, :2]
+    d2 = jnp.sum(rel * rel, axis=-1)
+    P = min(cfg.max_points, pts.shape[0])
+    top, sel = lax.top_k(jnp.where(msk, -d2, -jnp.inf), P)
+    m = jnp.isfinite(top)
+    keep = lambda a, fill: jnp.where(m.reshape(m.shape + (1,) * (a.ndim - 1)), a[sel], fill)  # noqa: E731
+    out = MultiFrameSet(
+        points=keep(pts, 0.0),
+        velocities=keep(vel, 0.0),
+        weights=keep(w, 0.0),
+        step_index=keep(sidx, -1),
+        mask=m,
+        source=keep(src, -1),
+        num_candidates=jnp.sum(msk.astype(jnp.int32)),
+    )
+    if P < cfg.max_points:  # fewer candidates than slots: pad
+        pad = cfg.max_points - P
+        out = MultiFrameSet(
+            *[jnp.pad(a, ((0, pad),) + ((0, 0),) * (a.ndim - 1)) for a in out[:-1]],
+            num_candidates=out.num_candidates,
+        )
+    return out
+
+
+def perceive_predict(pcfg: PerceptionConfig, qcfg: PredictionConfig, mcfg: MultiFrameConfig,
+                     state: PerceptionState, key, cloud, cloud_mask, pose):
+    """Perception, prediction and assembly of one frame (pure; jit with the configs static).
+
+    Returns:
+      ``(new_state, new_key, MultiFrameSet, PerceptionOutput, Prediction)``.
+    """
+    pose = jnp.asarray(pose, jnp.float32)
+    state, per = perception_lib.perceive(pcfg, state, cloud, cloud_mask, pose)
+    key, sub = jax.random.split(key)
+    speed = _speed(per.velocities)
+    moving = per.mask & (speed > qcfg.speed_threshold)
+    rel = per.points - pose[None, :2]
+    S = min(mcfg.max_sources, per.points.shape[0])
+    top, sel = lax.top_k(jnp.where(moving, -jnp.sum(rel * rel, axis=-1), -jnp.inf), S)
+    pred = prediction_lib.predict(qcfg, sub, per.points[sel], per.velocities[sel], jnp.isfinite(top))
+    mf = assemble(mcfg, qcfg, per, pred, pose)
+    return state, key, mf, per, pred
+
+
+_perceive_predict_jit = jax.jit(perceive_predict, static_argnums=(0, 1, 2))
+
+
+def bench_perception(
+    pcfg: PerceptionConfig | None = None,
+    qcfg: PredictionConfig | None = None,
+    mcfg: MultiFrameConfig | None = None,
+    kind: str = "scan",
+    num_points: int | None = None,
+    frames: int = 200,
+    seed: int = 0,
+) -> dict[str, float]:
+    """Latency of one jitted perception + prediction + assembly frame, in ms.
+
+    ``kind="scan"``: a 100-beam 180-degree 2-D scan of moving circles; ``kind="cloud"``: a
+    ``num_points`` (default 20,000) 3-D cloud (walls, a floor, moving boxes). Call with the
+    single-thread XLA flags set before jax is imported. Returns ``{"median", "p95"}`` (the first,
+    compiling call excluded).
+    """
+    rng = np.random.default_rng(seed)
+    qcfg = qcfg or PredictionConfig()
+    mcfg = mcfg or MultiFrameConfig()
+    dt = 0.1
+    if kind == "scan":
+        pcfg = pcfg or PerceptionConfig()
+        n = num_points or 100
+        angles = np.linspace(-np.pi / 2, np.pi / 2, n)
+        centres = rng.uniform([2, -6], [9, 6], (6, 2))
+        vels = rng.uniform(-1, 1, (6, 2))
+
+        def frame(t):
+            c = centres + t * dt * vels
+            d = np.stack([np.cos(angles), np.sin(angles)], 1)
+            proj = d @ c.T  # (n, 6)
+            disc = proj**2 - (np.sum(c**2, 1)[None] - 0.5**2)
+            r = np.where(disc > 0, proj - np.sqrt(np.maximum(disc, 0)), np.inf)
+            r = np.where(r > 0, r, np.inf).min(1)
+            pts, m = perception_lib.scan_to_points(np.minimum(r, 10.0), angles, 10.0)
+            return pts, m
+    elif kind == "cloud":
+        pcfg = pcfg or PerceptionConfig(max_points=256, voxel_size=0.1)
+        n = num_points or 20_000
+
+        def frame(t):
+            k = n // 4
+            wall = np.stack([rng.uniform(-10, 10, k), np.full(k, 6.0), rng.uniform(0, 2.5, k)], 1)
+            floor = np.stack([rng.uniform(0, 15, k), rng.uniform(-8, 8, k), rng.normal(0, 0.02, k)], 1)
+            boxes = rng.uniform(-0.4, 0.4, (n - 2 * k, 3)) + np.array([4.0 + 0.1 * t, -1.0, 0.8])
+            boxes[::2, :2] += np.array([2.0, 3.0 - 0.1 * t])
+            return np.concatenate([wall, floor, boxes]).astype(np.float32), np.ones(n, bool)
+    else:
+        raise ValueError(f"kind must be 'scan' or 'cloud', got {kind!r}")
+
+    state = perception_lib.init_state(pcfg)
+    key = jax.random.PRNGKey(seed)
+    frames_np = [frame(t) for t in range(min(frames, 50))]
+    inputs = [(jnp.asarray(p), jnp.asarray(m)) for p, m in frames_np]
+    pose = jnp.zeros((3,), jnp.float32)
+    out = _perceive_predict_jit(pcfg, qcfg, mcfg, state, key, *inputs[0], pose)
+    jax.block_until_ready(out)
+    ts = []
+    for t in range(frames):
+        p, m = inputs[t % len(inputs)]
+        t0 = time.perf_counter()
+        state, key, mf, _, _ = _perceive_predict_jit(pcfg, qcfg, mcfg, state, key, p, m, pose)
+        jax.block_until_ready(mf)
+        ts.append((time.perf_counter() - t0) * 1e3)
+    a = np.asarray(ts)
+    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95))}
+
+
+# ----------------------------------------------------------------------------- controller
+
+
+def _mf_planner_step(pparams, plcfg, pcfg, qcfg, mcfg, pstate, plstate, key, cloud, cmask, pose):
+    from mfneupan_jax import planner as planner_lib  # noqa: PLC0415
+
+    pstate, key, mf, per, pred = perceive_predict(pcfg, qcfg, mcfg, pstate, key, cloud, cmask, pose)
+    vel = mf.velocities if mcfg.planner_velocities else None
+    out = planner_lib.step(pparams, plcfg, plstate, pose, mf.points, mf.mask, vel, mf.weights,
+                           mf.step_index)
+    return out, pstate, key, mf, per
+
+
+_mf_planner_step_jit = jax.jit(_mf_planner_step, static_argnums=(1, 2, 3, 4))
+
+
+def _check_pose(pose) -> np.ndarray:
+    p = np.asarray(pose, np.float64).reshape(-1)
+    if p.shape != (3,) or not np.all(np.isfinite(p)):
+        raise ValueError(f"pose must be 3 finite values [x, y, theta], got {pose!r}")
+    return p
+
+
+class MfNeuPAN:
+    """Perception + prediction + the core planner, from raw points (numpy in, stateful).
+
+    Args:
+      planner: a :class:`mfneupan_jax.planner.Planner` (its params, config, path and state are
+        used; its state is advanced by :meth:`step`).
+      perception, prediction, multiframe: static configs.
+      seed: seed of the prediction key.
+    """
+
+    def __init__(self, planner, perception: PerceptionConfig = PerceptionConfig(),
+                 prediction: PredictionConfig = PredictionConfig(),
+                 multiframe: MultiFrameConfig | None = None, seed: int = 0):
+        self.planner = planner
+        self.perception_cfg = perception
+        self.prediction_cfg = prediction
+        if multiframe is None:
+            multiframe = MultiFrameConfig(
+                horizon=planner.cfg.receding, max_points=min(100, planner.cfg.dune_max_num)
+            )
+        if multiframe.horizon != planner.cfg.receding:
+            raise ValueError(
+                f"multiframe.horizon={multiframe.horizon} differs from the planner's receding="
+                f"{planner.cfg.receding}"
+            )
+        if abs(perception.dt - planner.cfg.step_time) > 1e-9 or abs(prediction.dt - planner.cfg.step_time) > 1e-9:
+            raise ValueError("perception.dt and prediction.dt must equal the planner's step_time")
+        self.multiframe_cfg = multiframe
+        self.seed = int(seed)
+        self.reset_perception()
+
+    @classmethod
+    def from_dict(cls, planner_cfg: Mapping[str, Any], robot_cfg: Mapping[str, Any] | None = None,
+                  checkpoint=None) -> "MfNeuPAN":
+        """From a resolved ``planner=mfneupan`` group: the planner keys plus ``perception``,
+        ``prediction``, ``multiframe`` mappings and an optional ``seed`` (strict keys)."""
+        from mfneupan_jax.planner import Planner  # noqa: PLC0415
+
+        d = dict(planner_cfg)
+        per = from_dict(PerceptionConfig, d.pop("perception", None))
+        pred_d = dict(d.pop("prediction", None) or {})
+        preset = pred_d.pop("preset", None)
+        if preset is not None:
+            if preset not in prediction_lib.GMM_PRESETS:
+                raise ConfigError(f"prediction.preset: unknown {preset!r}")
+            pred_d = {**prediction_lib.GMM_PRESETS[preset], **pred_d}
+        pred = from_dict(PredictionConfig, pred_d)
+        mf_d = dict(d.pop("multiframe", None) or {})
+        seed = int(d.pop("seed", 0))
+        planner = Planner.from_dict(d, robot_cfg, checkpoint=checkpoint)
+        mf_d.setdefault("horizon", planner.cfg.receding)
+        mf_d.setdefault("max_points", min(100, planner.cfg.dune_max_num))
+        mf = from_dict(MultiFrameConfig, mf_d)
+        return cls(planner, per, pred, mf, seed=seed)
+
+    def reset_perception(self, seed: int | None = None) -> None:
+        """Forgets tracks and history; restarts the prediction key."""
+        if seed is not None:
+            self.seed = int(seed)
+        self.perception_state = perception_lib.init_state(self.perception_cfg)
+        self.key = jax.random.PRNGKey(self.seed)
+        self.n_subsampled_total = 0
+
+    def set_path(self, waypoints, curve_style: str = "line", min_radius: float = 4.0, pose=None):
+        self.planner.set_path(waypoints, curve_style=curve_style, min_radius=min_radius, pose=pose)
+
+    def reset(self, pose, seed: int | None = None) -> None:
+        """Restarts the planner at ``pose`` and forgets tracks and history."""
+        self.planner.reset(_check_pose(pose))
+        self.reset_perception(seed)
+
+    def step(self, pose, points, mask=None, frame: str = "world"):
+        """One control step from raw points.
+
+        Args:
+          pose: ``(3,)`` world pose.
+          points: ``(N, 2)`` or ``(N, 3)`` points (``N`` may be 0); non-finite rows are dropped
+            (and counted).
+          mask: optional ``(N,)`` bool.
+          frame: ``"world"`` (2-D only) or ``"sensor"`` (the perception config's sensor mount).
+
+        Returns:
+          ``(PlannerOutput, diagnostics)``; diagnostics hold numpy arrays: the perceived points
+          and their estimated velocities and track ids, track states, counters, the multi-frame
+          set and its size.
+
+        Raises:
+          ValueError: bad pose, shape or frame, or no path set.
+        """
+        pose = _check_pose(pose)
+        if self.planner.path is None:
+            raise ValueError("set_path() must be called before step()")
+        if frame not in ("world", "sensor"):
+            raise ValueError(f"frame must be 'world' or 'sensor', got {frame!r}")
+        pts, m, n_sub = perception_lib.pad_points(points, self.multiframe_cfg.max_input_points, mask)
+        if frame == "world":
+            if pts.shape[1] != 2:
+                raise ValueError("world-frame input must be 2-D points (N, 2)")
+            c, s = np.cos(pose[2]), np.sin(pose[2])
+            rel = pts.astype(np.float64) - pose[None, :2]
+            pts = np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]], 1)
+            off = np.asarray(self.perception_cfg.sensor_offset[:2], np.float64)
+            if np.any(off != 0) or self.perception_cfg.sensor_yaw != 0:
+                cy, sy = np.cos(self.perception_cfg.sensor_yaw), np.sin(self.perception_cfg.sensor_yaw)
+                rel = pts - off[None]
+                pts = np.stack([cy * rel[:, 0] + sy * rel[:, 1], -sy * rel[:, 0] + cy * rel[:, 1]], 1)
+            pts = pts.astype(np.float32)
+        self.n_subsampled_total += n_sub
+        if self.planner.state is None:
+            self.planner.reset(pose)
+        out, self.perception_state, self.key, mf, per = _mf_planner_step_jit(
+            self.planner.params, self.planner.cfg, self.perception_cfg, self.prediction_cfg,
+            self.multiframe_cfg, self.perception_state, self.planner.state, self.key,
+            jnp.asarray(pts), jnp.asarray(m), jnp.asarray(pose, jnp.float32),
+        )
+        self.planner.state = out.state
+        per_np = jax.tree.map(np.asarray, per)
+        mf_np = jax.tree.map(np.asarray, mf)
+        diag = {
+            "points": per_np.points[per_np.mask],
+            "point_velocities": per_np.velocities[per_np.mask],
+            "point_track_ids": per_np.point_track_id[per_np.mask],
+            "source_index": per_np.source_index[per_np.mask],
+            "track_positions": per_np.track_positions[per_np.track_alive],
+            "track_velocities": per_np.track_velocities[per_np.track_alive],
+            "track_ids": per_np.track_ids[per_np.track_alive],
+            "counters": {k: int(v) for k, v in per_np.counters._asdict().items()},
+            "n_subsampled_input": int(n_sub),
+            "multiframe_points": mf_np.points[mf_np.mask],
+            "multiframe_source": mf_np.source[mf_np.mask],
+            "multiframe_candidates": int(mf_np.num_candidates),
+        }
+        return out, diag
+
+
+def _per_input(diag, n: int, world_points):
+    """Velocity estimate and track id for each of ``n`` input points: those of the nearest
+    perceived point (the voxel filter merges near-duplicates; evaluation only)."""
+    vel = np.zeros((n, 2))
+    ids = np.full((n,), -1, int)
+    P = diag["points"]
+    if n == 0 or P.shape[0] == 0:
+        return vel, ids
+    d = np.sum((world_points[:, None, :] - P[None, :, :]) ** 2, axis=-1)
+    j = np.argmin(d, axis=1)
+    return diag["point_velocities"][j].astype(np.float64), diag["point_track_ids"][j].astype(int)
+
+
+class MfNeuPANController:
+    """IR-SIM controller (``mfneupan_jax.sim.irsim_env`` protocol) around :class:`MfNeuPAN`.
+
+    Uses ``obs.pose`` and ``obs.points`` only (``uses_true_velocities`` is False); it reports
+    per-point velocity estimates and track ids for the runner's RMSE and identity-switch scores.
+    """
+
+    uses_true_velocities = False
+
+    def __init__(self, planner_cfg: Mapping[str, Any], robot_cfg: Mapping[str, Any] | None = None,
+                 checkpoint=None):
+        self.mf = MfNeuPAN.from_dict(planner_cfg, robot_cfg, checkpoint=checkpoint)
+
+    def reset(self, pose, route_waypoints, curve_style, min_radius) -> None:
+        self.mf.set_path(np.asarray(route_waypoints, np.float64), curve_style=curve_style,
+                         min_radius=float(min_radius))
+        self.mf.reset(np.asarray(pose, np.float64))
+
+    def act(self, obs):
+        from mfneupan_jax.sim.irsim_env import ControlResult  # noqa: PLC0415
+
+        pts = np.asarray(obs.points, np.float64).reshape(-1, 2)
+        out, diag = self.mf.step(obs.pose, pts)
+        vel, ids = _per_input(diag, pts.shape[0], pts)
+        extra = {
+            "stopped": bool(out.stopped),
+            "min_distance": float(out.min_distance),
+            "opt_states": np.asarray(out.opt_states),
+            "ref_states": np.asarray(out.ref_states),
+            "point_velocities": vel,
+            "point_track_ids": ids,
+            "n_tracks": int(diag["counters"]["n_tracks"]),
+            "multiframe_points": int(diag["multiframe_points"].shape[0]),
+        }
+        return ControlResult(np.asarray(out.action, np.float64), bool(out.arrived), extra)
+
+
+def irsim_controller(planner_cfg, robot_cfg=None):
+    """Registry factory for ``planner=mfneupan`` (``"mfneupan_jax.multiframe:irsim_controller"``)."""
+    return MfNeuPANController(planner_cfg, robot_cfg)

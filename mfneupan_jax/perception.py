@@ -1,0 +1,718 @@
+"""Multi-frame obstacle perception from raw points: filtering, DBSCAN, tracking, history.
+
+Notation
+--------
+Frames: the *sensor frame* is the lidar's (x forward, z up); it sits at ``sensor_offset``
+(``(x, y, z)`` in the robot frame) with yaw ``sensor_yaw``. A robot pose is ``pose = [x, y, th]``
+in the *world frame*. Internally points live in the *local frame*: world axes, origin at the robot
+position (float32 stays exact far from the world origin); everything returned is in the world frame.
+
+Shapes (all static, padded with boolean masks): raw input ``cloud: (N, 3)`` (3-D, sensor frame) or
+``(N, 2)`` (a 2-D scan already converted to points, see :func:`scan_to_points`) with
+``cloud_mask: (N,)``; ``M = max_points`` filtered points, ``C = max_clusters`` clusters,
+``K = max_tracks`` tracks, ``H = history_len`` past frames.
+
+Pipeline of :func:`perceive` (one frame)
+-----------------------------------------
+1. *Validity*: a point is dropped when masked out or not finite (counted in ``n_nonfinite``).
+2. *Height band* (3-D input only): keep ``height_min <= z_robot <= height_max`` with
+   ``z_robot = sensor_offset_z + z``. *Range*: keep ``range_min <= ||p_xy|| <= range_max``.
+3. *Voxel grid + projection*: the world-aligned grid of ``voxel_size`` columns (a voxel spans the
+   whole height band, since the planner only sees the ground-plane projection); the first point (in
+   input order) of each occupied column is kept, projected to 2-D. Exact, fixed-size: pairwise key
+   comparison for ``N <= 1024``, a scatter-min into a dense ``(2R+1)^2`` column grid otherwise
+   (``R = ceil(range_max / voxel_size) + 1``).
+4. *Cap*: when more than ``M`` columns remain, the ``M`` nearest the robot are kept
+   (``n_capped`` counts the rest).
+5. *Gaussian smoothing* (``smooth_sigma > 0``): with ``d_ij = ||p_i - p_j||``,
+   ``w_ij = exp(-d_ij^2 / (2 smooth_sigma^2)) [d_ij <= smooth_radius]`` over valid ``j`` (``i``
+   included, so ``w_ii = 1``), ``p_i <- sum_j w_ij p_j / sum_j w_ij``.
+6. *DBSCAN* (:func:`dbscan`), ``eps``, ``min_pts`` (the point itself counts, as in scikit-learn).
+7. *Clusters*: centre = mean of its points, extent = diagonal of its axis-aligned bounding box.
+8. *Tracking* (:func:`update_tracks`): constant-velocity Kalman filter per track, state
+   ``x = [px, py, vx, vy]``::
+
+       F = [[I, dt I], [0, I]],  Q = sigma_a^2 [[dt^4/4 I, dt^3/2 I], [dt^3/2 I, dt^2 I]],
+       H = [I, 0],               R = sigma_z^2 I
+       predict: x <- F x,  P <- F P F^T + Q
+       update:  S = H P H^T + R,  G = P H^T S^-1,  x <- x + G (z - H x),  P <- (I - G H) P
+
+   Greedy global nearest-neighbour association of predicted track positions to cluster centres
+   (repeatedly the closest pair within ``gate``), birth of a track for each unmatched cluster (in
+   a free slot), deletion after more than ``max_misses`` consecutive misses. Exponential smoothing
+   of the filtered velocity, ``v_hat_k = alpha v_hat_{k-1} + (1 - alpha) v_k``.
+9. *Point velocities*: each point inherits its cluster's track ``v_hat`` when the track is
+   confirmed (``hits >= min_hits``), the cluster is not *static* (extent ``<= static_extent``:
+   walls and large structure, whose partially observed centroid slides with the viewpoint, come
+   out at exactly zero) and ``||v_hat|| >= static_speed``; otherwise zero. Speeds are clipped to
+   ``max_speed``. Noise points get zero velocity.
+10. *History*: a ring of the last ``H`` frames of points in the world frame. Every frame each stored
+    point is advanced by its velocity times ``dt`` (static points stay), then points inside the
+    sensor's current field of view (``|bearing| <= fov_half_angle``, range ``<= fov_range``, from
+    the sensor at the current pose) are dropped when ``prune_history_in_fov``: the current scan
+    observes that region, so only obstacles that left the view are remembered.
+
+All state is an explicit pytree (:class:`PerceptionState`); :func:`perceive` is pure, jit-able
+(``cfg`` static) and vmap-able over robots.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+__all__ = [
+    "PerceptionConfig",
+    "Tracks",
+    "PerceptionState",
+    "PerceptionCounters",
+    "PerceptionOutput",
+    "init_state",
+    "perceive",
+    "scan_to_points",
+    "pad_points",
+    "preprocess",
+    "gaussian_smooth",
+    "dbscan",
+    "cluster_stats",
+    "kalman_matrices",
+    "kalman_predict",
+    "kalman_update",
+    "associate",
+    "update_tracks",
+]
+
+_PAIRWISE_DEDUP_MAX = 1024
+
+
+@dataclasses.dataclass(frozen=True)
+class PerceptionConfig:
+    """Static perception settings (hashable: a static argument of ``jax.jit``).
+
+    Attributes:
+      max_points: ``M``, filtered points kept per frame (nearest the robot).
+      max_clusters: ``C``, clusters with a centre (farther ones, in DBSCAN order, get no track).
+      max_tracks: ``K``, track slots.
+      history_len: ``H``, past frames kept in the history ring.
+      dt: frame period in seconds (Kalman step and history advance).
+      sensor_offset: sensor origin ``(x, y, z)`` in the robot frame (m).
+      sensor_yaw: sensor yaw in the robot frame (rad).
+      height_min, height_max: height band in the robot frame (3-D input only), m.
+      range_min, range_max: planar range band from the sensor, m.
+      voxel_size: ground-plane voxel (column) size, m.
+      smooth_sigma, smooth_radius: Gaussian smoothing (``smooth_sigma <= 0`` disables), m.
+      eps, min_pts: DBSCAN neighbourhood radius (m) and core threshold (point itself included).
+      gate: association gate between predicted track and cluster centre, m.
+      max_misses: a track is deleted after more than this many consecutive unmatched frames.
+      min_hits: matched frames before a track's velocity is reported.
+      process_noise: ``sigma_a``, white-acceleration standard deviation, m/s^2.
+      measurement_noise: ``sigma_z``, centre measurement standard deviation, m.
+      initial_velocity_std: prior standard deviation of a new track's velocity, m/s.
+      alpha: exponential velocity smoothing factor.
+      static_extent: clusters whose bounding-box diagonal exceeds this are static, m.
+      static_speed: smoothed speeds below this are reported as zero, m/s.
+      max_speed: reported speeds are clipped to this, m/s.
+      fov_half_angle, fov_range: sensor field of view used to prune the history.
+      prune_history_in_fov: drop history points the current scan can see.
+    """
+
+    max_points: int = 128
+    max_clusters: int = 32
+    max_tracks: int = 32
+    history_len: int = 10
+    dt: float = 0.1
+    sensor_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    sensor_yaw: float = 0.0
+    height_min: float = 0.05
+    height_max: float = 2.0
+    range_min: float = 0.0
+    range_max: float = 20.0
+    voxel_size: float = 0.1
+    smooth_sigma: float = 0.05
+    smooth_radius: float = 0.15
+    eps: float = 1.0
+    min_pts: int = 3
+    gate: float = 1.0
+    max_misses: int = 3
+    min_hits: int = 3
+    process_noise: float = 2.0
+    measurement_noise: float = 0.05
+    initial_velocity_std: float = 2.0
+    alpha: float = 0.7
+    static_extent: float = 3.5
+    static_speed: float = 0.1
+    max_speed: float = 5.0
+    fov_half_angle: float = math.pi / 2
+    fov_range: float = 10.0
+    prune_history_in_fov: bool = True
+
+    def __post_init__(self):
+        for name in ("max_points", "max_clusters", "max_tracks", "min_pts"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"PerceptionConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.history_len < 0:
+            raise ValueError(f"PerceptionConfig.history_len must be >= 0, got {self.history_len}")
+        for name in ("dt", "voxel_size", "eps", "gate", "range_max", "measurement_noise"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"PerceptionConfig.{name} must be > 0, got {getattr(self, name)}")
+        if not 0.0 <= self.alpha < 1.0:
+            raise ValueError(f"PerceptionConfig.alpha must be in [0, 1), got {self.alpha}")
+        if self.height_max < self.height_min or self.range_max < self.range_min:
+            raise ValueError("PerceptionConfig: empty height or range band")
+        if len(self.sensor_offset) != 3:
+            raise ValueError("PerceptionConfig.sensor_offset must have 3 entries (x, y, z)")
+        if self.grid_cells > 16_000_000:
+            raise ValueError(
+                f"PerceptionConfig: range_max / voxel_size gives {self.grid_cells} grid columns; "
+                "raise voxel_size or lower range_max"
+            )
+
+    @property
+    def grid_radius(self) -> int:
+        return int(math.ceil(self.range_max / self.voxel_size)) + 1
+
+    @property
+    def grid_cells(self) -> int:
+        return (2 * self.grid_radius + 1) ** 2
+
+
+class Tracks(NamedTuple):
+    """``K`` track slots (world frame). ``alive`` marks used slots."""
+
+    x: jax.Array  # (K, 4) Kalman state [px, py, vx, vy]
+    P: jax.Array  # (K, 4, 4) covariance
+    v_hat: jax.Array  # (K, 2) exponentially smoothed velocity
+    alive: jax.Array  # (K,) bool
+    misses: jax.Array  # (K,) int32 consecutive unmatched frames
+    hits: jax.Array  # (K,) int32 matched frames since birth
+    track_id: jax.Array  # (K,) int32 unique id (-1 when dead)
+    static: jax.Array  # (K,) bool: its cluster was static in the last matched frame
+
+
+class PerceptionState(NamedTuple):
+    tracks: Tracks
+    next_id: jax.Array  # () int32
+    history_points: jax.Array  # (H, M, 2) world frame, index 0 = previous frame
+    history_velocities: jax.Array  # (H, M, 2)
+    history_mask: jax.Array  # (H, M) bool
+    frame: jax.Array  # () int32 frames processed
+
+
+class PerceptionCounters(NamedTuple):
+    n_input: jax.Array  # points with a true input mask
+    n_nonfinite: jax.Array  # masked-in points dropped for NaN / inf
+    n_out_of_band: jax.Array  # finite points outside the height or range band
+    n_voxels: jax.Array  # occupied voxel columns
+    n_capped: jax.Array  # columns dropped by the max_points cap
+    n_points: jax.Array  # points returned
+    n_clusters: jax.Array  # DBSCAN clusters (all, including those beyond max_clusters)
+    n_tracks: jax.Array  # alive tracks after this frame
+    n_births: jax.Array
+    n_births_dropped: jax.Array  # unmatched clusters that found no free track slot
+
+
+class PerceptionOutput(NamedTuple):
+    points: jax.Array  # (M, 2) world frame
+    velocities: jax.Array  # (M, 2) estimated point velocities (zero for static / noise)
+    mask: jax.Array  # (M,) bool
+    source_index: jax.Array  # (M,) int32 row of the input cloud, -1 padding
+    labels: jax.Array  # (M,) int32 DBSCAN label, -1 noise / padding
+    point_track: jax.Array  # (M,) int32 track slot, -1 none
+    point_track_id: jax.Array  # (M,) int32 track id, -1 none
+    history_points: jax.Array  # (H*M, 2) world frame, advanced to the current time
+    history_velocities: jax.Array  # (H*M, 2)
+    history_mask: jax.Array  # (H*M,) bool
+    history_age: jax.Array  # (H*M,) int32 frames ago (1..H)
+    track_positions: jax.Array  # (K, 2) filtered positions
+    track_velocities: jax.Array  # (K, 2) smoothed velocities (as reported: static/unconfirmed -> 0)
+    track_alive: jax.Array  # (K,) bool
+    track_ids: jax.Array  # (K,) int32
+    counters: PerceptionCounters
+
+
+# ----------------------------------------------------------------------------- input helpers
+
+
+def scan_to_points(ranges, angles, range_max: float, range_min: float = 0.0):
+    """A 2-D lidar scan to sensor-frame points.
+
+    Args:
+      ranges: ``(N,)`` beam ranges; beams at or beyond ``range_max`` (no return), below
+        ``range_min`` or not finite are masked out.
+      angles: ``(N,)`` beam angles in the sensor frame (rad).
+
+    Returns:
+      ``points: (N, 2)`` and ``mask: (N,)`` (same array library as the inputs: numpy or jax).
+    """
+    xp = jnp if isinstance(ranges, jax.Array) or isinstance(angles, jax.Array) else np
+    ranges = xp.asarray(ranges, dtype=xp.float32)
+    angles = xp.asarray(angles, dtype=xp.float32)
+    if ranges.ndim != 1 or ranges.shape != angles.shape:
+        raise ValueError(f"scan_to_points: ranges {ranges.shape} and angles {angles.shape} must be equal 1-D")
+    ok = xp.isfinite(ranges) & (ranges < range_max - 1e-3) & (ranges >= range_min)
+    r = xp.where(ok, ranges, 0.0)
+    pts = xp.stack([r * xp.cos(angles), r * xp.sin(angles)], axis=-1)
+    return pts, ok
+
+
+def pad_points(points, max_n: int, mask=None):
+    """User-facing boundary: validates a point array and pads it to a static size ``max_n``.
+
+    Args:
+      points: ``(N, 2)`` or ``(N, 3)`` array-like (``N`` may be 0).
+      max_n: static padded size; a larger input is subsampled with a uniform stride.
+      mask: optional ``(N,)`` bool.
+
+    Returns:
+      ``(padded (max_n, D) float32, mask (max_n,) bool, n_subsampled)`` where ``n_subsampled``
+      counts input points dropped to fit ``max_n``.
+
+    Raises:
+      ValueError: wrong shape.
+    """
+    pts = np.asarray(points, dtype=np.float32)
+    if pts.ndim == 1 and pts.size == 0:
+        pts = pts.reshape(0, 2)
+    if pts.ndim != 2 or pts.shape[1] not in (2, 3):
+        raise ValueError(f"points must have shape (N, 2) or (N, 3), got {pts.shape}")
+    m = np.ones(pts.shape[0], bool) if mask is None else np.asarray(mask, bool)
+    if m.shape != (pts.shape[0],):
+        raise ValueError(f"mask must have shape ({pts.shape[0]},), got {m.shape}")
+    n_sub = 0
+    if pts.shape[0] > max_n:
+        idx = np.linspace(0, pts.shape[0] - 1, max_n).round().astype(np.int64)
+        n_sub = pts.shape[0] - max_n
+        pts, m = pts[idx], m[idx]
+    out = np.zeros((max_n, pts.shape[1]), np.float32)
+    out[: pts.shape[0]] = pts
+    om = np.zeros(max_n, bool)
+    om[: pts.shape[0]] = m
+    return out, om, n_sub
+
+
+# ----------------------------------------------------------------------------- geometry
+
+
+def _rot(theta):
+    c, s = jnp.cos(theta), jnp.sin(theta)
+    return jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])
+
+
+def _pairwise_sq(points):
+    diff = points[:, None, :] - points[None, :, :]
+    return jnp.sum(diff * diff, axis=-1)
+
+
+def preprocess(cfg: PerceptionConfig, cloud, cloud_mask, pose):
+    """Steps 1-5: validity, bands, voxel columns, cap, smoothing.
+
+    Returns:
+      ``(points (M, 2) local frame, mask (M,), source_index (M,) int32 row of the input cloud
+      (-1 padding), counts dict of int32 scalars)``.
+    """
+    n, dim = cloud.shape
+    cloud = cloud.astype(jnp.float32)
+    pose = pose.astype(jnp.float32)
+    finite = jnp.all(jnp.isfinite(cloud), axis=-1)
+    valid = cloud_mask & finite
+    n_input = jnp.sum(cloud_mask.astype(jnp.int32))
+    n_nonfinite = jnp.sum((cloud_mask & ~finite).astype(jnp.int32))
+    safe = jnp.where(valid[:, None], cloud, 0.0)
+
+    xy_s = safe[:, :2]
+    rng = jnp.sqrt(jnp.sum(xy_s * xy_s, axis=-1))
+    band = (rng >= cfg.range_min) & (rng <= cfg.range_max)
+    if dim == 3:
+        z = safe[:, 2] + cfg.sensor_offset[2]
+        band = band & (z >= cfg.height_min) & (z <= cfg.height_max)
+    keep = valid & band
+    n_out_of_band = jnp.sum((valid & ~band).astype(jnp.int32))
+
+    # sensor -> robot -> local (world axes, robot origin)
+    rot_sensor = _rot(jnp.float32(cfg.sensor_yaw))
+    xy_r = xy_s @ rot_sensor.T + jnp.asarray(cfg.sensor_offset[:2], jnp.float32)[None, :]
+    local = xy_r @ _rot(pose[2]).T
+
+    # voxel columns of a world-aligned grid, indexed relative to the robot's column
+    v = cfg.voxel_size
+    R = cfg.grid_radius
+    world = local + pose[None, :2]
+    cell = jnp.floor(world / v).astype(jnp.int32) - jnp.floor(pose[:2] / v).astype(jnp.int32)[None, :]
+    cell = jnp.clip(cell, -R, R) + R
+    key = cell[:, 0] * (2 * R + 1) + cell[:, 1]
+    idx = jnp.arange(n, dtype=jnp.int32)
+    if n <= _PAIRWISE_DEDUP_MAX:
+        same = (key[:, None] == key[None, :]) & keep[None, :] & (idx[None, :] < idx[:, None])
+        first = keep & ~jnp.any(same, axis=1)
+    else:
+        grid = jnp.full((cfg.grid_cells,), n, jnp.int32)
+        grid = grid.at[jnp.where(keep, key, cfg.grid_cells)].min(idx, mode="drop")
+        first = keep & (grid[key] == idx)
+    n_voxels = jnp.sum(first.astype(jnp.int32))
+
+    M = cfg.max_points
+    d2 = jnp.sum(local * local, axis=-1)
+    if n <= M:
+        pts = jnp.concatenate([local, jnp.zeros((M - n, 2), jnp.float32)], axis=0)
+        msk = jnp.concatenate([first, jnp.zeros((M - n,), bool)], axis=0)
+        src = jnp.concatenate([idx, jnp.full((M - n,), -1, jnp.int32)], axis=0)
+    else:
+        score = jnp.where(first, -d2, -jnp.inf)
+        top, sel = lax.top_k(score, M)
+        pts = local[sel]
+        msk = jnp.isfinite(top)
+        src = sel.astype(jnp.int32)
+    src = jnp.where(msk, src, -1)
+    n_capped = jnp.maximum(n_voxels - M, 0)
+    pts = jnp.where(msk[:, None], pts, 0.0)
+    if cfg.smooth_sigma > 0:
+        pts = gaussian_smooth(pts, msk, cfg.smooth_sigma, cfg.smooth_radius)
+    counts = dict(
+        n_input=n_input,
+        n_nonfinite=n_nonfinite,
+        n_out_of_band=n_out_of_band,
+        n_voxels=n_voxels,
+        n_capped=n_capped,
+        n_points=jnp.sum(msk.astype(jnp.int32)),
+    )
+    return pts, msk, src, counts
+
+
+def gaussian_smooth(points, mask, sigma: float, radius: float):
+    """Gaussian-weighted neighbourhood smoothing (module docstring, step 5); masked rows unchanged."""
+    d2 = _pairwise_sq(points)
+    w = jnp.exp(-d2 / (2.0 * sigma * sigma)) * ((d2 <= radius * radius) & mask[None, :])
+    w = jnp.where(mask[:, None], w, 0.0)
+    den = jnp.sum(w, axis=1)
+    sm = (w @ points) / jnp.maximum(den, 1e-12)[:, None]
+    return jnp.where((mask & (den > 0))[:, None], sm, points)
+
+
+# ----------------------------------------------------------------------------- clustering
+
+
+def dbscan(points, mask, eps: float, min_pts: int):
+    """DBSCAN over the valid rows of ``points: (M, 2)``; labels identical to scikit-learn's.
+
+    A point is *core* when at least ``min_pts`` valid points (itself included) lie within
+    ``eps`` (``<=``). Core components are found by min-label propagation over core-core edges
+    with pointer jumping (``lax.while_loop``); each component is labelled by the rank of its
+    smallest core index, as scikit-learn numbers clusters in order of their first core point. A
+    border point (non-core, adjacent to a core) joins the adjacent cluster with the smallest
+    label -- scikit-learn's rule, since it expands clusters one at a time in that order and a
+    border point keeps the first label it gets.
+
+    Returns:
+      ``(labels (M,) int32 with -1 for noise and padding, core (M,) bool)``.
+    """
+    M = points.shape[0]
+    adj = (_pairwise_sq(points) <= eps * eps) & mask[:, None] & mask[None, :]
+    deg = jnp.sum(adj.astype(jnp.int32), axis=1)
+    core = mask & (deg >= min_pts)
+    cc = adj & core[:, None] & core[None, :]
+    idx = jnp.arange(M, dtype=jnp.int32)
+    big = jnp.int32(M)
+    lab0 = jnp.where(core, idx, big)
+
+    def body(carry):
+        lab, _ = carry
+        nb = jnp.min(jnp.where(cc, lab[None, :], big), axis=1)
+        new = jnp.minimum(lab, nb)
+        new = jnp.where(core, new[jnp.minimum(new, M - 1)], big)
+        return new, jnp.any(new != lab)
+
+    lab, _ = lax.while_loop(lambda c: c[1], body, (lab0, jnp.array(True)))
+    border = jnp.min(jnp.where(adj & core[None, :], lab[None, :], big), axis=1)
+    lab = jnp.where(core, lab, border)
+    assigned = mask & (lab < big)
+    root = core & (lab == idx)
+    rank = jnp.cumsum(root.astype(jnp.int32)) - 1
+    labels = jnp.where(assigned, rank[jnp.minimum(lab, M - 1)], -1)
+    return labels.astype(jnp.int32), core
+
+
+def cluster_stats(points, labels, max_clusters: int):
+    """Centre ``(C, 2)``, point count ``(C,)``, bounding-box diagonal ``(C,)`` and validity ``(C,)``.
+
+    Labels ``>= C`` (and ``-1``) are ignored. Dense one-hot reductions (faster than scatters here).
+    """
+    C = max_clusters
+    oh = labels[:, None] == jnp.arange(C, dtype=labels.dtype)[None, :]  # (M, C)
+    cnt = jnp.sum(oh.astype(jnp.float32), axis=0)
+    s = oh.astype(points.dtype).T @ points
+    big = jnp.float32(1e9)
+    lo = jnp.min(jnp.where(oh[..., None], points[:, None, :], big), axis=0)
+    hi = jnp.max(jnp.where(oh[..., None], points[:, None, :], -big), axis=0)
+    valid = cnt > 0
+    centre = jnp.where(valid[:, None], s / jnp.maximum(cnt, 1.0)[:, None], 0.0)
+    ext = jnp.where(valid[:, None], hi - lo, 0.0)
+    extent = jnp.sqrt(jnp.sum(ext * ext, axis=-1))
+    return centre, cnt, extent, valid
+
+
+# ----------------------------------------------------------------------------- Kalman filter
+
+
+def kalman_matrices(dt: float, process_noise: float, measurement_noise: float):
+    """``F (4, 4), Q (4, 4), R (2, 2)`` of the constant-velocity model (module docstring)."""
+    I2 = np.eye(2)
+    F = np.block([[I2, dt * I2], [np.zeros((2, 2)), I2]])
+    q = process_noise**2
+    Q = q * np.block([[dt**4 / 4 * I2, dt**3 / 2 * I2], [dt**3 / 2 * I2, dt**2 * I2]])
+    R = measurement_noise**2 * I2
+    return (jnp.asarray(F, jnp.float32), jnp.asarray(Q, jnp.float32), jnp.asarray(R, jnp.float32))
+
+
+def kalman_predict(x, P, F, Q):
+    """One predict step for a single track: ``x (4,), P (4, 4)``."""
+    return F @ x, F @ P @ F.T + Q
+
+
+def kalman_update(x, P, z, R):
+    """One update with position measurement ``z (2,)`` (``H = [I, 0]``); 2x2 inverse in closed form."""
+    S = P[:2, :2] + R
+    det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
+    S_inv = jnp.stack([jnp.stack([S[1, 1], -S[0, 1]]), jnp.stack([-S[1, 0], S[0, 0]])]) / det
+    G = P[:, :2] @ S_inv  # (4, 2)
+    x = x + G @ (z - x[:2])
+    P = P - G @ P[:2, :]
+    return x, 0.5 * (P + P.T)
+
+
+def associate(track_pos, track_alive, centres, centre_valid, gate: float):
+    """Greedy global nearest neighbour: repeatedly match the closest (track, cluster) pair within ``gate``.
+
+    Returns:
+      ``match: (K,) int32`` cluster index per track, -1 unmatched.
+    """
+    K, C = track_pos.shape[0], centres.shape[0]
+    diff = track_pos[:, None, :] - centres[None, :, :]
+    d = jnp.sqrt(jnp.sum(diff * diff, axis=-1))
+    ok = track_alive[:, None] & centre_valid[None, :] & (d <= gate)
+    cost = jnp.where(ok, d, jnp.inf)
+
+    def body(carry):
+        cost, match, _ = carry
+        flat = jnp.argmin(cost)
+        k, c = flat // C, flat % C
+        found = jnp.isfinite(cost[k, c])
+        match = jnp.where(found, match.at[k].set(c.astype(jnp.int32)), match)
+        cost = jnp.where(found, cost.at[k, :].set(jnp.inf).at[:, c].set(jnp.inf), cost)
+        return cost, match, found
+
+    # at most min(K, C) rounds; stops as soon as no pair is left within the gate
+    init = (cost, jnp.full((K,), -1, jnp.int32), jnp.any(ok))
+    _, match, _ = lax.while_loop(lambda c: c[2], body, init)
+    return match
+
+
+def _init_tracks(K: int) -> Tracks:
+    return Tracks(
+        x=jnp.zeros((K, 4), jnp.float32),
+        P=jnp.tile(jnp.eye(4, dtype=jnp.float32)[None], (K, 1, 1)),
+        v_hat=jnp.zeros((K, 2), jnp.float32),
+        alive=jnp.zeros((K,), bool),
+        misses=jnp.zeros((K,), jnp.int32),
+        hits=jnp.zeros((K,), jnp.int32),
+        track_id=jnp.full((K,), -1, jnp.int32),
+        static=jnp.zeros((K,), bool),
+    )
+
+
+def update_tracks(cfg: PerceptionConfig, tracks: Tracks, next_id, centres, centre_valid, centre_static):
+    """Predict, associate, update, smooth, delete and give birth (module docstring, step 8).
+
+    Args:
+      centres: ``(C, 2)`` cluster centres, world frame; ``centre_valid``, ``centre_static: (C,)``.
+
+    Returns:
+      ``(tracks, next_id, cluster_track (C,) int32 slot or -1, n_births, n_births_dropped)``.
+    """
+    K, C = tracks.alive.shape[0], centres.shape[0]
+    F, Q, R = kalman_matrices(cfg.dt, cfg.process_noise, cfg.measurement_noise)
+    xp, Pp = jax.vmap(kalman_predict, in_axes=(0, 0, None, None))(tracks.x, tracks.P, F, Q)
+    match = associate(xp[:, :2], tracks.alive, centres, centre_valid, cfg.gate)
+    matched = match >= 0
+    z = centres[jnp.maximum(match, 0)]
+    xu, Pu = jax.vmap(kalman_update, in_axes=(0, 0, 0, None))(xp, Pp, z, R)
+    x = jnp.where(matched[:, None], xu, xp)
+    P = jnp.where(matched[:, None, None], Pu, Pp)
+    a = cfg.alpha
+    v_hat = jnp.where(matched[:, None], a * tracks.v_hat + (1.0 - a) * x[:, 2:], tracks.v_hat)
+    misses = jnp.where(matched, 0, tracks.misses + 1)
+    hits = jnp.where(matched, tracks.hits + 1, tracks.hits)
+    static = jnp.where(matched, centre_static[jnp.maximum(match, 0)], tracks.static)
+    alive = tracks.alive & (misses <= cfg.max_misses)
+
+    # births: the r-th unmatched cluster takes the r-th free slot
+    cl_taken = jnp.zeros((C,), bool).at[jnp.where(matched, match, C)].set(True, mode="drop")
+    unmatched = centre_valid & ~cl_taken
+    free = ~alive
+    cl_rank = jnp.cumsum(unmatched.astype(jnp.int32)) - 1
+    free_rank = jnp.cumsum(free.astype(jnp.int32)) - 1
+    pair = free[:, None] & unmatched[None, :] & (free_rank[:, None] == cl_rank[None, :])  # (K, C)
+    born = jnp.any(pair, axis=1)
+    born_c = jnp.argmax(pair, axis=1).astype(jnp.int32)
+    n_unmatched = jnp.sum(unmatched.astype(jnp.int32))
+    n_births = jnp.sum(born.astype(jnp.int32))
+    zc = centres[born_c]
+    x0 = jnp.concatenate([zc, jnp.zeros_like(zc)], axis=1)
+    P0 = jnp.diag(
+        jnp.asarray(
+            [cfg.measurement_noise**2] * 2 + [cfg.initial_velocity_std**2] * 2, jnp.float32
+        )
+    )
+    x = jnp.where(born[:, None], x0, x)
+    P = jnp.where(born[:, None, None], P0[None], P)
+    v_hat = jnp.where(born[:, None], 0.0, v_hat)
+    misses = jnp.where(born, 0, misses)
+    hits = jnp.where(born, 1, hits)
+    static = jnp.where(born, centre_static[born_c], static)
+    track_id = jnp.where(born, next_id + free_rank, jnp.where(alive, tracks.track_id, -1))
+    alive = alive | born
+    slot_match = jnp.where(matched & alive, match, -1)
+    cluster_track = jnp.full((C,), -1, jnp.int32)
+    cluster_track = cluster_track.at[jnp.where(slot_match >= 0, slot_match, C)].set(
+        jnp.arange(K, dtype=jnp.int32), mode="drop"
+    )
+    cluster_track = cluster_track.at[jnp.where(born, born_c, C)].set(
+        jnp.arange(K, dtype=jnp.int32), mode="drop"
+    )
+    new = Tracks(x=x, P=P, v_hat=v_hat, alive=alive, misses=misses, hits=hits,
+                 track_id=track_id.astype(jnp.int32), static=static)
+    return new, next_id + n_births, cluster_track, n_births, n_unmatched - n_births
+
+
+def _reported_velocity(cfg: PerceptionConfig, tracks: Tracks):
+    v = tracks.v_hat
+    speed = jnp.sqrt(jnp.sum(v * v, axis=-1))
+    ok = tracks.alive & (tracks.hits >= cfg.min_hits) & ~tracks.static & (speed >= cfg.static_speed)
+    scale = jnp.minimum(1.0, cfg.max_speed / jnp.maximum(speed, 1e-9))
+    return jnp.where(ok[:, None], v * scale[:, None], 0.0)
+
+
+# ----------------------------------------------------------------------------- main step
+
+
+def init_state(cfg: PerceptionConfig) -> PerceptionState:
+    """Empty tracks and history."""
+    H, M = cfg.history_len, cfg.max_points
+    return PerceptionState(
+        tracks=_init_tracks(cfg.max_tracks),
+        next_id=jnp.int32(0),
+        history_points=jnp.zeros((H, M, 2), jnp.float32),
+        history_velocities=jnp.zeros((H, M, 2), jnp.float32),
+        history_mask=jnp.zeros((H, M), bool),
+        frame=jnp.int32(0),
+    )
+
+
+def perceive(cfg: PerceptionConfig, state: PerceptionState, cloud, cloud_mask, pose):
+    """One perception frame.
+
+    Args:
+      cfg: static configuration.
+      state: previous :class:`PerceptionState` (:func:`init_state` for the first frame).
+      cloud: ``(N, 3)`` sensor-frame 3-D points or ``(N, 2)`` 2-D scan points; any values where
+        ``cloud_mask`` is false (NaN allowed).
+      cloud_mask: ``(N,)`` bool.
+      pose: ``(3,)`` robot pose ``[x, y, th]``, world frame.
+
+    Returns:
+      ``(new_state, PerceptionOutput)``.
+
+    Raises:
+      ValueError: at trace time, for shapes other than the above.
+    """
+    cloud = jnp.asarray(cloud)
+    cloud_mask = jnp.asarray(cloud_mask)
+    pose = jnp.asarray(pose)
+    if cloud.ndim != 2 or cloud.shape[1] not in (2, 3):
+        raise ValueError(f"perceive: cloud must have shape (N, 2) or (N, 3), got {cloud.shape}")
+    if cloud_mask.shape != cloud.shape[:1] or cloud_mask.dtype != jnp.bool_:
+        raise ValueError(f"perceive: cloud_mask must be bool of shape {cloud.shape[:1]}, got "
+                         f"{cloud_mask.dtype}{cloud_mask.shape}")
+    if pose.shape != (3,):
+        raise ValueError(f"perceive: pose must have shape (3,), got {pose.shape}")
+    pose = pose.astype(jnp.float32)
+    pts, msk, src, counts = preprocess(cfg, cloud, cloud_mask, pose)
+    labels, _ = dbscan(pts, msk, cfg.eps, cfg.min_pts)
+    n_clusters = jnp.max(labels) + 1
+    centres, _, extent, cvalid = cluster_stats(pts, labels, cfg.max_clusters)
+    world = pts + pose[None, :2]
+    centres_w = centres + pose[None, :2]
+    tracks, next_id, cluster_track, n_births, n_births_dropped = update_tracks(
+        cfg, state.tracks, state.next_id, centres_w, cvalid, extent > cfg.static_extent
+    )
+    v_track = _reported_velocity(cfg, tracks)
+    C = cfg.max_clusters
+    in_c = (labels >= 0) & (labels < C)
+    slot = jnp.where(in_c, cluster_track[jnp.clip(labels, 0, C - 1)], -1)
+    has = slot >= 0
+    vel = jnp.where(has[:, None], v_track[jnp.maximum(slot, 0)], 0.0)
+    vel = jnp.where(msk[:, None], vel, 0.0)
+    point_id = jnp.where(has, tracks.track_id[jnp.maximum(slot, 0)], -1)
+    world = jnp.where(msk[:, None], world, 0.0)
+
+    # history: advance stored frames, prune what the sensor sees now, then push this frame
+    H, M = cfg.history_len, cfg.max_points
+    hp = state.history_points + cfg.dt * state.history_velocities
+    hm = state.history_mask
+    if cfg.prune_history_in_fov and H > 0:
+        th = pose[2] + cfg.sensor_yaw
+        s_pos = pose[:2] + _rot(pose[2]) @ jnp.asarray(cfg.sensor_offset[:2], jnp.float32)
+        rel = hp - s_pos[None, None, :]
+        fwd = rel[..., 0] * jnp.cos(th) + rel[..., 1] * jnp.sin(th)
+        dist = jnp.sqrt(jnp.sum(rel * rel, axis=-1))
+        # |bearing| <= half angle  <=>  cos(bearing) >= cos(half angle)
+        seen = (fwd >= math.cos(min(cfg.fov_half_angle, math.pi)) * dist) & (dist <= cfg.fov_range)
+        hm = hm & ~seen
+    hv = state.history_velocities
+    if H > 0:
+        new_hp = jnp.concatenate([world[None], hp[:-1]], axis=0)
+        new_hv = jnp.concatenate([vel[None], hv[:-1]], axis=0)
+        new_hm = jnp.concatenate([msk[None], hm[:-1]], axis=0)
+    else:
+        new_hp, new_hv, new_hm = hp, hv, hm
+    age = jnp.broadcast_to(jnp.arange(1, H + 1, dtype=jnp.int32)[:, None], (H, M))
+
+    new_state = PerceptionState(
+        tracks=tracks,
+        next_id=next_id,
+        history_points=new_hp,
+        history_velocities=new_hv,
+        history_mask=new_hm,
+        frame=state.frame + 1,
+    )
+    counters = PerceptionCounters(
+        **counts,
+        n_clusters=n_clusters.astype(jnp.int32),
+        n_tracks=jnp.sum(tracks.alive.astype(jnp.int32)),
+        n_births=n_births,
+        n_births_dropped=n_births_dropped,
+    )
+    out = PerceptionOutput(
+        points=world,
+        velocities=vel,
+        mask=msk,
+        source_index=src,
+        labels=labels,
+        point_track=slot.astype(jnp.int32),
+        point_track_id=point_id.astype(jnp.int32),
+        history_points=hp.reshape(H * M, 2),
+        history_velocities=hv.reshape(H * M, 2),
+        history_mask=hm.reshape(H * M),
+        history_age=age.reshape(H * M),
+        track_positions=tracks.x[:, :2],
+        track_velocities=v_track,
+        track_alive=tracks.alive,
+        track_ids=tracks.track_id,
+        counters=counters,
+    )
+    return new_state, out

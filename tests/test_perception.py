@@ -1,0 +1,315 @@
+"""Perception: DBSCAN vs scikit-learn, one hand-checked Kalman step, tracking, bad input, batching."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from sklearn.cluster import DBSCAN
+from sklearn.metrics import adjusted_rand_score
+
+from mfneupan_jax import perception as P
+
+_dbscan = jax.jit(P.dbscan, static_argnums=(2, 3))
+_perceive = jax.jit(P.perceive, static_argnums=0)
+_update_tracks = jax.jit(P.update_tracks, static_argnums=0)
+
+
+def _scene(rng, n, k, spread, noise_frac, size=12.0):
+    centres = rng.uniform(-size, size, (k, 2))
+    n_noise = int(noise_frac * n)
+    blobs = centres[rng.integers(0, k, n - n_noise)] + rng.normal(0, spread, (n - n_noise, 2))
+    noise = rng.uniform(-size, size, (n_noise, 2))
+    pts = np.concatenate([blobs, noise]).astype(np.float32)
+    return pts[rng.permutation(n)]
+
+
+@pytest.mark.parametrize("spread,noise_frac,min_pts", [
+    (0.2, 0.1, 3), (0.5, 0.3, 4), (1.0, 0.5, 2), (0.8, 0.2, 6), (1.5, 0.0, 3),
+])
+def test_dbscan_matches_sklearn(spread, noise_frac, min_pts):
+    rng = np.random.default_rng(int(spread * 100) + min_pts)
+    M = 160
+    for trial in range(6):
+        n = int(rng.integers(10, M + 1))
+        pts = _scene(rng, n, int(rng.integers(1, 8)), spread, noise_frac)
+        ref = DBSCAN(eps=1.0, min_samples=min_pts).fit(pts.astype(np.float64))
+        pad = np.zeros((M, 2), np.float32)
+        pad[:n] = pts
+        pad[n:] = 1e3 * rng.normal(size=(M - n, 2))  # padding values must not matter
+        mask = np.arange(M) < n
+        labels, core = _dbscan(jnp.asarray(pad), jnp.asarray(mask), 1.0, min_pts)
+        labels, core = np.asarray(labels), np.asarray(core)
+        assert np.all(labels[n:] == -1) and not core[n:].any()
+        ref_core = np.zeros(n, bool)
+        ref_core[ref.core_sample_indices_] = True
+        np.testing.assert_array_equal(core[:n], ref_core)
+        np.testing.assert_array_equal(labels[:n] == -1, ref.labels_ == -1)  # same noise set
+        assert adjusted_rand_score(ref.labels_, labels[:n]) == 1.0
+        # the tie rule for border points reproduces scikit-learn's labels exactly
+        np.testing.assert_array_equal(labels[:n], ref.labels_)
+
+
+def test_kalman_one_step_by_hand():
+    dt, q, r = 0.1, 2.0, 0.05
+    F, Q, R = (np.asarray(a, np.float64) for a in P.kalman_matrices(dt, q, r))
+    np.testing.assert_allclose(F, [[1, 0, dt, 0], [0, 1, 0, dt], [0, 0, 1, 0], [0, 0, 0, 1]])
+    # hand values: q^2 dt^4/4 = 1e-4, q^2 dt^3/2 = 2e-3, q^2 dt^2 = 4e-2
+    np.testing.assert_allclose(Q[0, 0], 1e-4, rtol=1e-5)
+    np.testing.assert_allclose(Q[0, 2], 2e-3, rtol=1e-5)
+    np.testing.assert_allclose(Q[2, 2], 4e-2, rtol=1e-5)
+    x = np.array([1.0, 2.0, 0.5, -0.5])
+    Pm = np.diag([0.01, 0.01, 1.0, 1.0])
+    xp, Pp = P.kalman_predict(jnp.asarray(x, jnp.float32), jnp.asarray(Pm, jnp.float32),
+                              jnp.asarray(F, jnp.float32), jnp.asarray(Q, jnp.float32))
+    # x axis by hand: px = 1 + 0.1*0.5 = 1.05; P_pp = 0.01 + dt^2*1 + 1e-4 = 0.0201,
+    # P_pv = dt*1 + 2e-3 = 0.102, P_vv = 1 + 0.04 = 1.04
+    np.testing.assert_allclose(np.asarray(xp), [1.05, 1.95, 0.5, -0.5], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(Pp)[0, 0], 0.0201, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(Pp)[0, 2], 0.102, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(Pp)[2, 2], 1.04, rtol=1e-5)
+    z = np.array([1.10, 1.90])
+    xu, Pu = P.kalman_update(xp, Pp, jnp.asarray(z, jnp.float32), jnp.asarray(R, jnp.float32))
+    # gain per axis: S = 0.0201 + 0.0025 = 0.0226; G_p = 0.0201/0.0226, G_v = 0.102/0.0226
+    gp, gv = 0.0201 / 0.0226, 0.102 / 0.0226
+    np.testing.assert_allclose(np.asarray(xu), [1.05 + gp * 0.05, 1.95 - gp * 0.05,
+                                                0.5 + gv * 0.05, -0.5 - gv * 0.05], rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(Pu)[0, 0], 0.0201 * (1 - gp), rtol=1e-4)
+    np.testing.assert_allclose(np.asarray(Pu)[2, 2], 1.04 - gv * 0.102, rtol=1e-4)
+
+
+def _centres(zs, C):
+    c = np.zeros((C, 2), np.float32)
+    v = np.zeros(C, bool)
+    c[: len(zs)] = zs
+    v[: len(zs)] = True
+    return jnp.asarray(c), jnp.asarray(v)
+
+
+def test_kalman_constant_velocity_smoothed_error():
+    cfg = P.PerceptionConfig(max_tracks=4, max_clusters=4, process_noise=0.3, measurement_noise=0.05)
+    v = np.array([1.0, 0.5])
+    errs = []
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        tracks, nid = P._init_tracks(4), jnp.int32(0)
+        for k in range(40):
+            z = np.array([0.0, 1.0]) + k * cfg.dt * v + rng.normal(0, 0.05, 2)
+            c, val = _centres([z], 4)
+            tracks, nid, ct, _, _ = _update_tracks(cfg, tracks, nid, c, val, jnp.zeros(4, bool))
+            if k >= 20:
+                errs.append(np.linalg.norm(np.asarray(tracks.v_hat[0]) - v))
+        assert int(nid) == 1 and int(ct[0]) == 0  # one track, never re-born
+    assert np.sqrt(np.mean(np.square(errs))) < 0.05
+
+
+def test_association_crossing_keeps_identities():
+    cfg = P.PerceptionConfig(max_tracks=4, max_clusters=4, process_noise=0.5, gate=1.0)
+    tracks, nid = P._init_tracks(4), jnp.int32(0)
+    ids_a, ids_b = [], []
+    for k in range(40):
+        t = k * cfg.dt
+        a = np.array([-2.0 + 1.0 * t, 0.0])  # along +x
+        b = np.array([0.0, -2.0 + 1.0 * t]) + np.array([0.0, 0.3])  # along +y, passes 0.2 m away
+        order = [b, a] if k % 2 else [a, b]  # cluster order changes between frames
+        c, val = _centres(order, 4)
+        tracks, nid, ct, _, _ = _update_tracks(cfg, tracks, nid, c, val, jnp.zeros(4, bool))
+        ct = np.asarray(ct)
+        tid = np.asarray(tracks.track_id)
+        ia, ib = (1, 0) if k % 2 else (0, 1)
+        ids_a.append(tid[ct[ia]])
+        ids_b.append(tid[ct[ib]])
+    assert len(set(ids_a)) == 1 and len(set(ids_b)) == 1 and ids_a[0] != ids_b[0]
+    assert int(nid) == 2
+
+
+def _blob(centre, rng, n=12, r=0.3):
+    a = rng.uniform(0, 2 * np.pi, n)
+    return np.asarray(centre)[None] + r * np.stack([np.cos(a), np.sin(a)], 1)
+
+
+def _pad(pts, N=128):
+    out = np.zeros((N, pts.shape[1]), np.float32)
+    out[: len(pts)] = pts
+    return jnp.asarray(out), jnp.asarray(np.arange(N) < len(pts))
+
+
+def test_perceive_tracks_two_passing_obstacles_and_static_wall():
+    cfg = P.PerceptionConfig(process_noise=0.5)
+    rng = np.random.default_rng(0)
+    state = P.init_state(cfg)
+    pose = jnp.zeros(3)
+    wall = np.stack([np.linspace(-3, 8, 60), np.full(60, 5.0)], 1)
+    for k in range(40):
+        t = k * cfg.dt
+        a = _blob([1.0 + 1.0 * t, 1.0], rng)
+        b = _blob([6.0 - 1.0 * t, -1.0], rng)
+        wall_k = wall + rng.normal(0, 0.01, wall.shape)
+        cloud, m = _pad(np.concatenate([a, b, wall_k]))
+        state, out = _perceive(cfg, state, cloud, m, pose)
+    out = jax.tree.map(np.asarray, out)
+    pts, vel, ids = out.points[out.mask], out.velocities[out.mask], out.point_track_id[out.mask]
+    on_a = np.linalg.norm(pts - [5.0, 1.0], axis=1) < 0.6
+    on_b = np.linalg.norm(pts - [2.0, -1.0], axis=1) < 0.6
+    on_wall = np.abs(pts[:, 1] - 5.0) < 0.2
+    assert on_a.sum() > 3 and on_b.sum() > 3 and on_wall.sum() > 20
+    np.testing.assert_allclose(vel[on_a].mean(0), [1.0, 0.0], atol=0.1)
+    np.testing.assert_allclose(vel[on_b].mean(0), [-1.0, 0.0], atol=0.1)
+    assert np.all(vel[on_wall] == 0.0)  # large structure is static
+    assert len(set(ids[on_a])) == 1 and len(set(ids[on_b])) == 1 and ids[on_a][0] != ids[on_b][0]
+    assert int(out.counters.n_tracks) == 3 and int(state.next_id) == 3  # a, b, wall: no re-births
+
+
+def test_history_keeps_points_that_left_the_field_of_view():
+    cfg = P.PerceptionConfig(history_len=10)
+    rng = np.random.default_rng(1)
+    state = P.init_state(cfg)
+    blob = _blob([3.0, 0.0], rng)
+    cloud, m = _pad(blob)
+    state, out = _perceive(cfg, state, cloud, m, jnp.zeros(3))  # seen ahead (static)
+    n_seen = int(out.counters.n_points)
+    empty, em = _pad(np.zeros((0, 2)))
+    # turn around: the blob is now behind the robot, outside the 180-degree view
+    state, out = _perceive(cfg, state, empty, em, jnp.array([0.0, 0.0, np.pi]))
+    hp = np.asarray(out.history_points)[np.asarray(out.history_mask)]
+    assert hp.shape[0] == n_seen
+    np.testing.assert_allclose(hp.mean(0), blob.mean(0), atol=0.1)
+    # facing it again with nothing there: the view shows the space is free, history is pruned
+    state, out = _perceive(cfg, state, empty, em, jnp.zeros(3))
+    assert not np.asarray(out.history_mask).any()
+    # ten frames later a remembered point is gone
+    state = P.init_state(cfg)
+    state, _ = _perceive(cfg, state, cloud, m, jnp.zeros(3))
+    for _ in range(10):
+        state, out = _perceive(cfg, state, empty, em, jnp.array([0.0, 0.0, np.pi]))
+    assert np.asarray(out.history_mask).sum() == n_seen
+    state, out = _perceive(cfg, state, empty, em, jnp.array([0.0, 0.0, np.pi]))
+    assert not np.asarray(out.history_mask).any()
+
+
+def test_moving_history_points_are_advanced():
+    cfg = P.PerceptionConfig(process_noise=0.5)
+    rng = np.random.default_rng(2)
+    state = P.init_state(cfg)
+    for k in range(25):
+        cloud, m = _pad(_blob([2.0 + 0.1 * k, -1.0], rng))
+        state, out = _perceive(cfg, state, cloud, m, jnp.zeros(3))
+    # the robot turns away; the obstacle's remembered points keep moving with it
+    empty, em = _pad(np.zeros((0, 2)))
+    for _ in range(5):
+        state, out = _perceive(cfg, state, empty, em, jnp.array([0.0, 0.0, np.pi]))
+    hp = np.asarray(out.history_points)
+    hm = np.asarray(out.history_mask)
+    age = np.asarray(out.history_age)
+    newest = hm & (age == 5)  # the last frame the obstacle was seen (k = 24)
+    assert newest.sum() > 5
+    # 5 frames later the true centre is at x = 2 + 0.1 * 29
+    np.testing.assert_allclose(hp[newest].mean(0), [2.0 + 0.1 * 29, -1.0], atol=0.15)
+
+
+def test_bad_input_nan_inf_empty_and_cap():
+    cfg = P.PerceptionConfig(max_points=32)
+    state = P.init_state(cfg)
+    rng = np.random.default_rng(3)
+    pts = np.stack([np.full(20, 2.0), np.linspace(-2.0, 2.0, 20)], 1)  # 0.21 m apart: 20 voxels
+    pts[3] = np.nan
+    pts[7] = [np.inf, 1.0]
+    cloud, m = _pad(pts, 64)
+    state, out = _perceive(cfg, state, cloud, m, jnp.zeros(3))
+    assert int(out.counters.n_nonfinite) == 2
+    assert np.all(np.isfinite(np.asarray(out.points)))
+    assert int(out.counters.n_points) == 18
+    # empty cloud: no tracks, no error
+    empty, em = _pad(np.zeros((0, 2)), 64)
+    s0, out = _perceive(cfg, P.init_state(cfg), empty, em, jnp.zeros(3))
+    assert int(out.counters.n_tracks) == 0 and not np.asarray(out.mask).any()
+    # too many points: downsampled to the cap, with a counter
+    many = np.stack(np.meshgrid(np.arange(10) * 0.5 + 1, np.arange(10) * 0.5 - 2), -1).reshape(-1, 2)
+    cloud, m = _pad(many, 128)
+    _, out = _perceive(cfg, P.init_state(cfg), cloud, m, jnp.zeros(3))
+    assert int(out.counters.n_voxels) == 100
+    assert int(out.counters.n_capped) == 100 - 32 and int(out.counters.n_points) == 32
+    kept = np.asarray(out.points)[np.asarray(out.mask)]
+    far = np.linalg.norm(many, axis=1)
+    assert np.linalg.norm(kept, axis=1).max() <= np.sort(far)[31] + 0.06  # the nearest are kept
+
+
+def test_3d_cloud_height_band_and_voxels():
+    cfg = P.PerceptionConfig(max_points=64, height_min=0.1, height_max=1.5, voxel_size=0.2,
+                             sensor_offset=(0.0, 0.0, 0.5), smooth_sigma=0.0)
+    rng = np.random.default_rng(4)
+    n = 3000  # > the pairwise-dedup size: the dense grid path
+    xy = rng.uniform([1.0, -1.0], [3.0, 1.0], (n, 2))
+    z = rng.uniform(-1.0, 2.0, n)  # sensor frame; robot height z + 0.5
+    cloud = jnp.asarray(np.concatenate([xy, z[:, None]], 1).astype(np.float32))
+    state, out = _perceive(cfg, P.init_state(cfg), cloud, jnp.ones(n, bool), jnp.array([10.0, 5.0, 0.3]))
+    in_band = ((z + 0.5) >= 0.1) & ((z + 0.5) <= 1.5)
+    assert int(out.counters.n_out_of_band) == int((~in_band).sum())
+    # reference voxel count: distinct world columns of the in-band points
+    c, s = np.cos(0.3), np.sin(0.3)
+    w = np.array([10.0, 5.0]) + xy @ np.array([[c, s], [-s, c]])
+    cols = {tuple(v) for v in np.floor(w[in_band] / 0.2).astype(int)}
+    assert int(out.counters.n_voxels) == len(cols)
+    assert int(out.counters.n_points) == min(64, len(cols))
+    pts = np.asarray(out.points)[np.asarray(out.mask)]
+    assert np.all(np.linalg.norm(pts - [10.0, 5.0], axis=1) < 3.2)
+
+
+def test_wrong_shapes_raise():
+    cfg = P.PerceptionConfig()
+    st = P.init_state(cfg)
+    with pytest.raises(ValueError, match="shape"):
+        P.perceive(cfg, st, jnp.zeros((10, 4)), jnp.ones(10, bool), jnp.zeros(3))
+    with pytest.raises(ValueError, match="cloud_mask"):
+        P.perceive(cfg, st, jnp.zeros((10, 2)), jnp.ones(9, bool), jnp.zeros(3))
+    with pytest.raises(ValueError, match="pose"):
+        P.perceive(cfg, st, jnp.zeros((10, 2)), jnp.ones(10, bool), jnp.zeros(2))
+    with pytest.raises(ValueError, match="shape"):
+        P.pad_points(np.zeros((5, 5)), 16)
+    with pytest.raises(ValueError):
+        P.PerceptionConfig(max_points=0)
+    pts, m, n_sub = P.pad_points(np.ones((40, 2)), 16)
+    assert pts.shape == (16, 2) and m.all() and n_sub == 24
+    pts, m, n_sub = P.pad_points([], 16)
+    assert pts.shape == (16, 2) and not m.any() and n_sub == 0
+
+
+def test_no_recompile_when_point_count_changes():
+    cfg = P.PerceptionConfig()
+    f = jax.jit(P.perceive, static_argnums=0)
+    state = P.init_state(cfg)
+    rng = np.random.default_rng(5)
+    sizes = []
+    for n in (0, 5, 37, 100):
+        cloud, m = _pad(rng.uniform(-5, 5, (n, 2)), 100)
+        state, _ = f(cfg, state, cloud, m, jnp.zeros(3))
+        sizes.append(f._cache_size())  # (the cache is shared with other jits of perceive)
+    assert sizes[0] >= 1 and len(set(sizes)) == 1
+
+
+def test_vmap_over_64_frames():
+    cfg = P.PerceptionConfig(max_points=64, max_tracks=8, max_clusters=8)
+    rng = np.random.default_rng(6)
+    B, N = 64, 64
+    clouds = np.zeros((B, N, 2), np.float32)
+    masks = np.zeros((B, N), bool)
+    for b in range(B):
+        n = int(rng.integers(0, N))
+        clouds[b, :n] = rng.uniform(-6, 6, (n, 2))
+        masks[b, :n] = True
+    poses = jnp.asarray(rng.uniform(-1, 1, (B, 3)).astype(np.float32))
+    states = jax.vmap(lambda _: P.init_state(cfg))(jnp.arange(B))
+    f = jax.jit(jax.vmap(P.perceive, in_axes=(None, 0, 0, 0, 0)), static_argnums=0)
+    st_b, out_b = f(cfg, states, jnp.asarray(clouds), jnp.asarray(masks), poses)
+    assert out_b.points.shape == (B, 64, 2)
+    for b in (0, 17, 63):
+        _, out = _perceive(cfg, P.init_state(cfg), jnp.asarray(clouds[b]), jnp.asarray(masks[b]), poses[b])
+        np.testing.assert_array_equal(np.asarray(out_b.labels[b]), np.asarray(out.labels))
+        np.testing.assert_allclose(np.asarray(out_b.points[b]), np.asarray(out.points), atol=1e-5)
+
+
+def test_scan_to_points():
+    ranges = np.array([1.0, 10.0, np.nan, 2.0])
+    angles = np.array([0.0, 0.5, 1.0, np.pi / 2])
+    pts, m = P.scan_to_points(ranges, angles, range_max=10.0)
+    np.testing.assert_array_equal(m, [True, False, False, True])
+    np.testing.assert_allclose(pts[m], [[1.0, 0.0], [0.0, 2.0]], atol=1e-6)
