@@ -44,6 +44,7 @@ def _abs(path: str) -> pathlib.Path:
 
 @hydra.main(version_base=None, config_path="../configs", config_name="run_irsim")
 def main(cfg: DictConfig) -> dict:
+    logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)  # "no TPU" notices
     raw = OmegaConf.to_container(cfg, resolve=True)
     choices = HydraConfig.get().runtime.choices
     name = raw["controller"] or choices.get("planner")

@@ -273,7 +273,7 @@ def test_true_velocity_hook_and_metrics():
 
 
 def test_controller_registry():
-    assert {"neupan", "neupan_gtvel"} <= set(ie.CONTROLLERS)
+    assert {"neupan", "neupan_gtvel", "mfneupan"} <= set(ie.CONTROLLERS)
     ie.register_controller("_test_pp", lambda cfg, robot: PurePursuit(**cfg))
     c = ie.make_controller("_test_pp", {"speed": 1.0}, None)
     assert isinstance(c, ie.Controller) and c.speed == 1.0
@@ -282,3 +282,39 @@ def test_controller_registry():
         ie.make_controller("_test_lazy", {}, None)
     with pytest.raises(KeyError, match="registered"):
         ie.make_controller("_nope", {}, None)
+
+
+# ---------------------------------------------------------------------------- the real planner
+
+
+def _load_yaml(p):
+    import yaml
+
+    return yaml.safe_load(Path(p).read_text())
+
+
+def test_short_episode_real_planner_and_gtvel_config():
+    """A few dozen steps of the shipped planner (planner/neupan, robot/diff) on the small world."""
+    pytest.importorskip("mfneupan_jax.planner")
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base=None):
+        base = compose(config_name="run_irsim", overrides=["world=small"])
+        gt = compose(config_name="run_irsim", overrides=["planner=neupan_gtvel"])
+    from omegaconf import OmegaConf
+
+    planner_cfg = OmegaConf.to_container(base.planner, resolve=True)
+    robot_cfg = OmegaConf.to_container(base.robot, resolve=True)
+    assert OmegaConf.to_container(gt.planner, resolve=True) == planner_cfg
+    assert planner_cfg == _load_yaml(ROOT / "configs" / "planner" / "neupan.yaml")
+
+    report = ie.run_episodes(
+        ie.resolve_world(base.world, WORLDS),
+        lambda: ie.make_controller("neupan", planner_cfg, robot_cfg),
+        seeds=[0],
+        settings=ie.EpisodeSettings(max_steps=60),
+    )
+    _check_schema(report)
+    ep = report["episodes"][0]
+    assert ep["success"] and not ep["collision"], ep
+    assert 7.9 < ep["path_length_m"] < 9.0 and ep["min_clearance_m"] > 1.0

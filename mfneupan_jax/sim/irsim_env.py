@@ -239,6 +239,8 @@ def _neupan_gtvel_factory(cfg, robot_cfg):
 
 register_controller("neupan", _neupan_factory)
 register_controller("neupan_gtvel", _neupan_gtvel_factory)
+# perception + prediction + planner from raw points (issue 3), imported on first use
+register_controller("mfneupan", "mfneupan_jax.multiframe:irsim_controller")
 
 
 # --------------------------------------------------------------------------------------------
