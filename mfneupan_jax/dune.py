@@ -78,6 +78,7 @@ DEFAULT_CHECKPOINT: pathlib.Path = pathlib.Path(__file__).resolve().parent / "ch
 _WEIGHTS_FILE = "params.msgpack"
 _META_FILE = "meta.json"
 TRAIN_COMMAND = "python train/train_dune.py"
+_OVERESTIMATE_TOL = 1e-5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,6 +130,8 @@ class DuneTrainConfig:
       near_fraction: share of the points sampled instead within ``near_range`` metres of the robot
         (uniform in the distance band, then in the direction), which is where accuracy matters.
       near_range: metres from the robot for the dense share.
+      near_power: the dense share's distance is ``near_range * u ** near_power`` for uniform
+        ``u``; above 1 concentrates points at the boundary, where ``mu`` turns fastest.
       steps: optimiser steps.
       batch_size: points per step; ``0`` or ``>= num_points`` means full batch.
       lr: initial Adam learning rate.
@@ -143,8 +146,9 @@ class DuneTrainConfig:
 
     num_points: int = 50_000
     sample_range: float = 10.0
-    near_fraction: float = 0.5
+    near_fraction: float = 0.3
     near_range: float = 3.0
+    near_power: float = 1.0
     steps: int = 6000
     batch_size: int = 2048
     lr: float = 5e-3
@@ -245,11 +249,12 @@ def _raw_output(params: DuneParams, points):
     return model(_features(params, points))
 
 
-def _feasible(params: DuneParams, z):
+def _feasible(params: DuneParams, z, normalize: str | None = None):
     """``relu(z)`` scaled onto the dual-feasible set (see ``DuneConfig.normalize``)."""
+    normalize = params.cfg.normalize if normalize is None else normalize
     mu = jax.nn.relu(z)
     norm = jnp.linalg.norm(mu @ params.G, axis=-1, keepdims=True)
-    if params.cfg.normalize == "unit":
+    if normalize == "unit":
         return mu / jnp.maximum(norm, 1e-6)
     return mu / jnp.maximum(norm, 1.0)
 
@@ -338,16 +343,16 @@ def sample_points(robot: Robot, cfg: DuneTrainConfig, key: jax.Array) -> jax.Arr
     order = jnp.argsort(~outside, stable=True)  # outside points first, in sampling order
     far = cand[order[:n_far]]
     # Near share: a point on the boundary pushed outward along its normal cone by a uniform distance.
-    mu_pts = _boundary_offsets(robot, n_near, cfg.near_range, k_near_d, k_near_p)
+    mu_pts = _boundary_offsets(robot, n_near, cfg.near_range, cfg.near_power, k_near_d, k_near_p)
     return jnp.concatenate([far, mu_pts], axis=0)
 
 
-def _boundary_offsets(robot: Robot, n: int, near_range: float, key_d, key_p):
-    """Points at uniform distance in ``(0, near_range]`` from the polygon, spread along its offset curve."""
+def _boundary_offsets(robot: Robot, n: int, near_range: float, power: float, key_d, key_p):
+    """Points at distance ``near_range * u ** power`` from the polygon, uniform along the offset curve."""
     verts = jnp.asarray(robot.vertex_array, jnp.float32)
     G = jnp.asarray(robot.G, jnp.float32)
     E = verts.shape[0]
-    d = jax.random.uniform(key_d, (n,), minval=1e-4, maxval=near_range)
+    d = jnp.maximum(near_range * jax.random.uniform(key_d, (n,)) ** power, 1e-4)
     # Perimeter of the offset curve at distance d: P + 2 pi d (edges + circular arcs at vertices).
     lengths = jnp.linalg.norm(jnp.roll(verts, -1, axis=0) - verts, axis=1)
     angles_prev = jnp.arctan2(jnp.roll(G, 1, axis=0)[:, 1], jnp.roll(G, 1, axis=0)[:, 0])
@@ -372,11 +377,18 @@ def _boundary_offsets(robot: Robot, n: int, near_range: float, key_d, key_p):
     return jnp.where(is_edge[:, None], edge_pt, vert_pt)
 
 
-def dune_loss(params: DuneParams, points, mu_star, dist_star, key, w=(1.0, 1.0, 1.0, 1.0)):
-    """NeuPAN's DUNE loss on a batch (see the module docstring); returns ``(loss, terms)``."""
+def dune_loss(params: DuneParams, points, mu_star, dist_star, key, w=(1.0, 1.0, 1.0, 1.0),
+              normalize: str = "clip"):
+    """NeuPAN's DUNE loss on a batch (see the module docstring); returns ``(loss, terms)``.
+
+    ``normalize`` is the scaling used for the loss. ``"clip"`` (default) trains the magnitude of
+    mu too and has bounded gradients; ``"unit"`` has a ``1/||G^T mu||`` singularity that made
+    training diverge for some seeds. A ``"unit"`` network at inference only gains from it (its
+    error is then second order in the direction error of ``G^T mu``).
+    """
     w_mu, w_dist, w_lam, w_obj = w
     z = _raw_output(params, points)
-    mu = _feasible(params, z)
+    mu = _feasible(params, z, normalize)
     G, h = params.G, params.h
     margins = points @ G.T - h[None, :]
     dist = jnp.sum(mu * margins, axis=-1)
@@ -493,7 +505,8 @@ def evaluate_dune(params: DuneParams, robot: Robot, num_points: int = 20_000, se
     """Accuracy of :func:`dune_distance` on uniform points in ``[-r, r]^2`` outside ``robot``.
 
     The reference is the exact numpy :func:`~mfneupan_jax.robot.point_polygon_distance`. Errors are
-    ``estimate - exact`` (positive = overestimate, the unsafe side).
+    ``estimate - exact`` (positive = overestimate, the unsafe side); ``overestimate_fraction``
+    counts errors above 10 micrometres (float32 rounding of a 15 m distance is about 1e-6 m).
     """
     rng = np.random.default_rng(seed)
     pts = rng.uniform(-sample_range, sample_range, size=(num_points, 2))
@@ -512,7 +525,7 @@ def evaluate_dune(params: DuneParams, robot: Robot, num_points: int = 20_000, se
         "val_distance_max_m": float(abs_err.max()),
         "val_distance_max_within_3m_m": float(abs_err[near].max()),
         "mean_signed_error_m": float(err.mean()),
-        "overestimate_fraction": float(np.mean(err > 1e-6)),
+        "overestimate_fraction": float(np.mean(err > _OVERESTIMATE_TOL)),
         "max_overestimate_m": float(max(err.max(), 0.0)),
     }
 

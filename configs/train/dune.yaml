@@ -11,7 +11,8 @@ net:
 fit:
   num_points: 50000
   sample_range: 10.0
-  near_fraction: 0.5
+  near_fraction: 0.3
+  near_power: 1.0
   near_range: 3.0
   steps: 6000
   batch_size: 2048
