@@ -111,7 +111,8 @@ def sample_gmm(key, shape, means, variances, weights):
     cum = np.cumsum(np.asarray(weights, np.float64) / float(sum(weights)))[:-1]
     # one uniform picks the component (inverse CDF of the weights), one gives the normal draw
     u = jax.random.uniform(key, (2,) + tuple(shape), jnp.float32, minval=1e-7, maxval=1.0 - 1e-7)
-    comp = jnp.sum((u[0][..., None] >= jnp.asarray(cum, jnp.float32)).astype(jnp.int32), axis=-1)
+    cum = jnp.asarray(cum, jnp.float32).reshape((1,) * len(shape) + (-1,))
+    comp = jnp.sum((u[0][..., None] >= cum).astype(jnp.int32), axis=-1)
     z = jnp.sqrt(2.0).astype(jnp.float32) * lax.erf_inv(2.0 * u[1] - 1.0)
     return means[comp] + std[comp] * z
 

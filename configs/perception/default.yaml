@@ -1,0 +1,31 @@
+# Multi-frame perception (mfneupan_jax.perception.PerceptionConfig), tuned for IR-SIM's
+# 100-beam 180-degree lidar2d at 10 Hz. Keys are strict (a misspelling fails).
+max_points: 128           # M: filtered points per frame (nearest the robot)
+max_clusters: 32
+max_tracks: 32
+history_len: 10           # past frames remembered (world frame)
+dt: 0.1                   # must equal the planner's step_time
+sensor_offset: [0.0, 0.0, 0.0]
+sensor_yaw: 0.0
+height_min: 0.05          # height band (robot frame), 3-D clouds only
+height_max: 2.0
+range_min: 0.0
+range_max: 20.0
+voxel_size: 0.1           # ground-plane voxel columns
+smooth_sigma: 0.05        # Gaussian neighbourhood smoothing (<= 0 disables)
+smooth_radius: 0.15
+eps: 1.0                  # DBSCAN (the paper's)
+min_pts: 3
+gate: 1.0                 # association gate (m)
+max_misses: 3
+min_hits: 3
+process_noise: 0.5        # Kalman white-acceleration std (m/s^2)
+measurement_noise: 0.05   # Kalman centre measurement std (m)
+initial_velocity_std: 2.0
+alpha: 0.7                # exponential velocity smoothing (the paper's)
+static_extent: 3.5        # clusters larger than this (bounding-box diagonal, m) are static
+static_speed: 0.1
+max_speed: 5.0
+fov_half_angle: 1.5707963  # 180-degree lidar
+fov_range: 10.0
+prune_history_in_fov: true

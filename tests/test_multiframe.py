@@ -1,0 +1,153 @@
+"""Multi-frame set: sources, weights, union vs time-indexed step indices, no recompiles, batching,
+and the MfNeuPAN controller on a tiny closed loop."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mfneupan_jax import multiframe as MF
+from mfneupan_jax import perception as P
+from mfneupan_jax import prediction as Q
+
+_pp = jax.jit(MF.perceive_predict, static_argnums=(0, 1, 2))
+
+
+def _blob(centre, rng, n=10, r=0.3):
+    a = np.linspace(0, 2 * np.pi, n, endpoint=False) + rng.uniform(0, 0.1)
+    return np.asarray(centre)[None] + r * np.stack([np.cos(a), np.sin(a)], 1)
+
+
+def _pad(pts, N=128):
+    out = np.zeros((N, 2), np.float32)
+    out[: len(pts)] = pts
+    return jnp.asarray(out), jnp.asarray(np.arange(N) < len(pts))
+
+
+def _run(mcfg, qcfg=Q.PredictionConfig(), frames=25):
+    pcfg = P.PerceptionConfig()
+    rng = np.random.default_rng(0)
+    state, key = P.init_state(pcfg), jax.random.PRNGKey(0)
+    for k in range(frames):
+        moving = _blob([3.0 + 0.1 * k, 1.0], rng)  # 1 m/s along +x
+        static = _blob([4.0, -2.0], rng)
+        cloud, m = _pad(np.concatenate([moving, static]))
+        state, key, mf, per, pred = _pp(pcfg, qcfg, mcfg, state, key, cloud, m, jnp.zeros(3))
+    return jax.tree.map(np.asarray, (mf, per, pred))
+
+
+def test_union_set_has_current_and_virtual_points_with_weights():
+    mcfg = MF.MultiFrameConfig(mode="union", max_points=400, weight_beta=0.5)
+    mf, per, pred = _run(mcfg)
+    m = mf.mask
+    src, w, sidx = mf.source[m], mf.weights[m], mf.step_index[m]
+    assert np.all(sidx == -1)  # union: every point constrains every step
+    n_cur = int(per.mask.sum())
+    assert (src == 0).sum() == n_cur
+    virt = src == 2
+    assert virt.sum() == int(pred.mask.sum()) > 0
+    # virtual points lie ahead of the moving obstacle (x grows), weights 1 + beta |v| ~ 1.5
+    assert mf.points[m][virt][:, 0].min() > 5.0
+    np.testing.assert_allclose(w[virt], 1.5, atol=0.08)
+    cur_pts = mf.points[m][src == 0]
+    static_w = w[src == 0][cur_pts[:, 1] < -1.0]
+    np.testing.assert_array_equal(static_w, 1.0)
+    assert int(mf.num_candidates) == m.sum()
+
+
+def test_time_indexed_steps_and_horizon_cut():
+    mcfg = MF.MultiFrameConfig(mode="time_indexed", max_points=400, horizon=10)
+    mf, per, pred = _run(mcfg, Q.PredictionConfig(mode="constant_velocity"))
+    m = mf.mask
+    src, sidx, pts = mf.source[m], mf.step_index[m], mf.points[m]
+    virt = src == 2
+    assert set(np.unique(sidx[virt])) == set(range(1, 11))  # steps beyond the horizon dropped
+    assert np.all(sidx[~virt] == -1)
+    # the constant-velocity point of step j sits j*dt*v ahead of its source: x advances by ~0.1 j
+    srcx = per.points[per.mask & (np.linalg.norm(per.velocities, axis=1) > 0.3)][:, 0]
+    for j in (1, 5, 10):
+        xs = pts[virt & (sidx == j)][:, 0]
+        np.testing.assert_allclose(xs.mean(), srcx.mean() + 0.1 * j, atol=0.08)
+
+
+def test_set_is_capped_to_the_nearest_points():
+    mcfg = MF.MultiFrameConfig(max_points=30)
+    mf, per, _ = _run(mcfg)
+    assert mf.mask.sum() == 30 and int(mf.num_candidates) > 30
+    full, _, _ = _run(MF.MultiFrameConfig(max_points=400))  # same seeds: all candidates
+    d_all = np.sort(np.linalg.norm(full.points[full.mask], axis=1))
+    d = np.sort(np.linalg.norm(mf.points[mf.mask], axis=1))
+    np.testing.assert_allclose(d, d_all[:30], rtol=1e-6)  # exactly the nearest survive
+
+
+def test_prediction_none_gives_no_virtual_points():
+    mf, _, _ = _run(MF.MultiFrameConfig(max_points=400), Q.PredictionConfig(mode="none"))
+    assert not np.any(mf.source[mf.mask] == 2)
+
+
+def test_no_recompile_and_vmap():
+    pcfg, qcfg, mcfg = P.PerceptionConfig(), Q.PredictionConfig(), MF.MultiFrameConfig()
+    f = jax.jit(MF.perceive_predict, static_argnums=(0, 1, 2))
+    rng = np.random.default_rng(1)
+    state, key = P.init_state(pcfg), jax.random.PRNGKey(0)
+    sizes = []
+    for n in (0, 3, 50, 128):
+        cloud, m = _pad(rng.uniform(-5, 5, (n, 2)))
+        state, key, *_ = f(pcfg, qcfg, mcfg, state, key, cloud, m, jnp.zeros(3))
+        sizes.append(f._cache_size())
+    assert len(set(sizes)) == 1
+    B = 64
+    clouds = jnp.asarray(rng.uniform(-5, 5, (B, 128, 2)).astype(np.float32))
+    masks = jnp.asarray(rng.random((B, 128)) < 0.5)
+    states = jax.vmap(lambda _: P.init_state(pcfg))(jnp.arange(B))
+    keys = jax.random.split(jax.random.PRNGKey(0), B)
+    vf = jax.jit(jax.vmap(MF.perceive_predict, in_axes=(None, None, None, 0, 0, 0, 0, None)),
+                 static_argnums=(0, 1, 2))
+    _, _, mf, _, _ = vf(pcfg, qcfg, mcfg, states, keys, clouds, masks, jnp.zeros(3))
+    assert mf.points.shape == (B, mcfg.max_points, 2)
+
+
+def test_config_validation():
+    with pytest.raises(ValueError):
+        MF.MultiFrameConfig(mode="both")
+    with pytest.raises(ValueError):
+        MF.MultiFrameConfig(max_points=0)
+
+
+def test_bench_perception_runs():
+    r = MF.bench_perception(kind="scan", frames=5)
+    assert set(r) == {"median", "p95"} and r["median"] > 0
+
+
+@pytest.mark.slow
+def test_mfneupan_closed_loop_passes_a_moving_obstacle():
+    """A straight route with an obstacle crossing it: the controller uses raw points only."""
+    pytest.importorskip("flax")
+    from mfneupan_jax.planner import Planner
+
+    planner = Planner()
+    ctrl = MF.MfNeuPAN(planner)
+    ctrl.set_path(np.array([[0.0, 0.0, 0.0], [16.0, 0.0, 0.0]]))
+    ctrl.reset([0.0, 0.0, 0.0])
+    pose = np.array([0.0, 0.0, 0.0])
+    rng = np.random.default_rng(0)
+    angles = np.linspace(-np.pi / 2, np.pi / 2, 100)
+    min_gap = np.inf
+    for t in range(120):
+        c = np.array([9.0, -4.0 + 0.6 * t * 0.1])  # obstacle radius 0.5 crossing at 0.6 m/s
+        d = np.stack([np.cos(pose[2] + angles), np.sin(pose[2] + angles)], 1)
+        rel = c - pose[:2]
+        proj = d @ rel
+        disc = proj**2 - (rel @ rel - 0.25)
+        r = np.where((disc > 0) & (proj > 0), proj - np.sqrt(np.maximum(disc, 0)), np.inf)
+        pts = pose[:2] + r[np.isfinite(r) & (r < 10), None] * d[np.isfinite(r) & (r < 10)]
+        out, diag = ctrl.step(pose, pts + rng.normal(0, 0.01, pts.shape))
+        v, w = np.asarray(out.action, np.float64)
+        pose = pose + 0.1 * np.array([v * np.cos(pose[2]), v * np.sin(pose[2]), w])
+        # robot half extents 0.8 x 1.0: gap between the robot's circumcircle-free box and the disc
+        min_gap = min(min_gap, np.linalg.norm(pose[:2] - c) - 0.5)
+        if np.linalg.norm(pose[:2] - [16.0, 0.0]) < 0.2:
+            break
+    assert np.linalg.norm(pose[:2] - [16.0, 0.0]) < 0.5
+    assert min_gap > 0.8  # never closer than the robot's half length
+    assert diag["counters"]["n_tracks"] >= 0
