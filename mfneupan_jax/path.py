@@ -249,10 +249,10 @@ def _check_waypoints(waypoints, curve_style: str, min_count: int = 2) -> np.ndar
     wp = np.asarray(waypoints, dtype=np.float64)
     if wp.ndim != 2 or wp.shape[1] not in (2, 3):
         raise ValueError(f"waypoints must have shape (M, 3) (or (M, 2) for lines), got {wp.shape}")
-    if wp.shape[0] < min_count:
-        raise ValueError(f"a route needs at least 2 poses, got {wp.shape[0]} waypoint(s)")
     if not np.all(np.isfinite(wp)):
         raise ValueError("waypoints contain NaN or inf")
+    if wp.shape[0] < min_count:
+        raise ValueError(f"a route needs at least 2 poses, got {wp.shape[0]} waypoint(s)")
     if curve_style not in ("line", "dubins"):
         raise ValueError(f"curve_style must be 'line' or 'dubins', got {curve_style!r}")
     if wp.shape[1] == 2:

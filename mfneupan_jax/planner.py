@@ -38,12 +38,15 @@ Stop / escape policy (replaces the reference's "output zero below 0.1 m", which 
 robot in front of movers and deadlocks in static worlds):
 
 * Arrived (within ``arrive_threshold`` of the route end): command ``[0, 0]``, ``stopped = True``.
-* Danger (DUNE clearance at the current pose ``< collision_threshold``): the robot keeps
-  planning. The NRMP action with ``|v|`` capped to ``escape_speed`` is executed if the predicted
-  clearance after one step (points moved by ``dt v``) is not smaller than the current one;
-  otherwise the candidate among ``{(+-escape_speed, 0), (0, +-w_clip), (0, 0)}`` with the largest
-  predicted clearance is executed. ``stopped`` is True only when that choice is ``(0, 0)``, and the
-  next step plans again from scratch: there is no latched freeze.
+* Danger (the DUNE clearance at the current pose, or the one predicted after executing the
+  action for one step with the points moved by ``dt v``, is below ``collision_threshold``): the
+  robot keeps planning. The action with ``|v|`` capped to ``escape_speed`` is executed if its
+  predicted clearance is at least ``min(current clearance, collision_threshold)``; otherwise the
+  candidate among ``{(+-escape_speed, 0), (0, +-w_clip), (0, 0)}`` with the largest predicted
+  clearance is executed. ``stopped`` is True only when that choice is ``(0, 0)``, and the next step
+  plans again from scratch: there is no latched freeze. (The one-step check matters because the
+  NRMP obstacle rows depend on the position only: turning in place can swing a corner of the
+  rectangle into an obstacle.)
 * Otherwise the post-processed NRMP action. Reversing is limited to ``max_reverse_speed`` (the NRMP
   lower speed bound), well below the forward limit, because the lidar does not see behind.
 """
@@ -305,7 +308,11 @@ def _zero_problem(cfg: PlannerConfig, dtype) -> nrmp_lib.NRMPProblem:
 
 
 def init_state(cfg: PlannerConfig, path: path_lib.RefPath, pose, velocity=None) -> PlannerState:
-    """A fresh state at ``pose`` (jittable). The first nominal follows the reference speeds.
+    """A fresh state at ``pose`` (jittable).
+
+    The first nominal trajectory is the robot at rest at ``pose``: a nominal that drives ahead
+    along the route could pass through an obstacle, and the DUNE features linearized there would
+    push the plan out on the far side.
 
     Args:
       velocity: optional current ``[v, w]`` of the robot (default at rest).
@@ -313,11 +320,7 @@ def init_state(cfg: PlannerConfig, path: path_lib.RefPath, pose, velocity=None) 
     pose = jnp.asarray(pose, path.points.dtype)
     dtype = pose.dtype
     T, dt = cfg.receding, cfg.step_time
-    ref = _reference(cfg, path, pose, jnp.zeros((), dtype))
-    dth = jnp.diff(ref.s_ref[:, 2])
-    w = jnp.clip(dth / dt, -cfg.max_speed[1], cfg.max_speed[1])
-    v = jnp.clip(ref.v_ref, -cfg.max_reverse_speed, cfg.max_speed[0])
-    u_bar = jnp.stack([v, w], axis=-1).astype(dtype)
+    u_bar = jnp.zeros((T, 2), dtype)
     last = jnp.zeros((2,), dtype) if velocity is None else jnp.asarray(velocity, dtype)
     return PlannerState(
         path=path,
@@ -490,27 +493,31 @@ def step(
         )
 
     # 4. PAN.
-    mu0, dist0 = features(s_bar)
-    min_distance = jnp.min(dist0[0])
-    sol0 = nrmp_lib.solve(ncfg, weights, problem_for(s_bar, u_bar, mu0, dist0), warm)
-    s_new = rollout(pose, sol0.u, dt)
-    change0 = jnp.max(jnp.linalg.norm(s_new - s_bar, axis=-1))
+    def iterate(s_cur, u_cur, warm_cur):
+        mu, dist = features(s_cur)
+        sol = nrmp_lib.solve(ncfg, weights, problem_for(s_cur, u_cur, mu, dist), warm_cur)
+        s_nxt = rollout(pose, sol.u, dt)
+        change = jnp.max(jnp.linalg.norm(s_nxt - s_cur, axis=-1))
+        return sol, s_nxt, change, jnp.min(dist[0])
 
     def pan_iter(_, carry):
         def run(carry):
-            s_cur, sol, _, used, _ = carry
-            mu, dist = features(s_cur)
-            new_sol = nrmp_lib.solve(ncfg, weights, problem_for(s_cur, sol.u, mu, dist), sol.warm)
-            s_nxt = rollout(pose, new_sol.u, dt)
-            ch = jnp.max(jnp.linalg.norm(s_nxt - s_cur, axis=-1))
-            return s_nxt, new_sol, ch < cfg.iter_threshold, used + 1, ch
+            s_cur, sol, _, _, _, used = carry
+            new_sol, s_nxt, change, min_dist = iterate(s_cur, sol.u, sol.warm)
+            return s_nxt, new_sol, change, min_dist, change < cfg.iter_threshold, used + 1
 
         # Early stop as a mask: once converged, later iterations keep the previous result. (Under
         # vmap this cond is a select; unbatched it also skips the work.)
-        return lax.cond(carry[2], lambda c: c, run, carry)
+        return lax.cond(carry[4], lambda c: c, run, carry)
 
-    carry = (s_new, sol0, change0 < cfg.iter_threshold, jnp.ones((), jnp.int32), change0)
-    s_opt, sol, _, used, change = lax.fori_loop(0, cfg.iter_num - 1, pan_iter, carry)
+    # The carried solution starts as zeros holding the warm-start controls and ADMM state.
+    shapes = jax.eval_shape(iterate, s_bar, u_bar, warm)
+    sol_init = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes[0])._replace(
+        u=u_bar, warm=warm
+    )
+    carry = (s_bar, sol_init, jnp.zeros((), dtype), jnp.asarray(jnp.inf, dtype),
+             jnp.zeros((), bool), jnp.zeros((), jnp.int32))
+    s_opt, sol, change, min_distance, _, used = lax.fori_loop(0, cfg.iter_num, pan_iter, carry)
 
     # 5. Output policy.
     u_star = sol.u[0]
@@ -522,8 +529,13 @@ def step(
     is_arrived = path_lib.arrived(
         state.path, pose, ref.progress, cfg.arrive_threshold, cfg.arrive_progress_margin
     )
-    danger = min_distance < cfg.collision_threshold
     next_valid = step_valid[1]
+    thr = cfg.collision_threshold
+    # Predicted clearance one step ahead (points moved by dt v): NRMP's obstacle rows model the
+    # position only, so a turn that swings a corner into an obstacle must be caught here.
+    predicted = _min_clearance(dune, unicycle_step(pose, action, dt)[None], world[1], next_valid)[0]
+    danger = jnp.minimum(min_distance, predicted) < thr
+    floor = jnp.minimum(min_distance, thr)
 
     def escape(action):
         capped = action.at[0].set(jnp.clip(action[0], -cfg.escape_speed, cfg.escape_speed))
@@ -534,7 +546,7 @@ def step(
         ).astype(dtype)
         nxt = unicycle_step(jnp.broadcast_to(pose, (cands.shape[0], 3)), cands, dt)
         clear = _min_clearance(dune, nxt, world[1], next_valid)
-        ok = clear[0] >= min_distance
+        ok = clear[0] >= floor
         best = jnp.argmax(clear[1:]) + 1
         choice = jnp.where(ok, 0, best)
         return cands[choice], choice > 0, choice == cands.shape[0] - 1

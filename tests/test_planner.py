@@ -1,0 +1,249 @@
+"""Planner: closed-loop tracking and avoidance on the unicycle, boundary errors, jit/vmap behaviour.
+
+Closed loops integrate the exact unicycle (forward Euler, numpy) with the planner's action and
+measure the true clearance with the exact point-to-polygon distance.
+"""
+
+import math
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import yaml
+
+from mfneupan_jax import planner as pl
+from mfneupan_jax.config import ConfigError
+from mfneupan_jax.dune import load_dune
+from mfneupan_jax.robot import make_robot, point_polygon_distance
+
+CFG = pl.PlannerConfig()
+ROBOT = make_robot(length=1.6, width=2.0)
+CONFIGS = pathlib.Path(__file__).resolve().parents[1] / "configs" / "planner"
+
+
+@pytest.fixture(scope="module")
+def dune():
+    return load_dune()[0]
+
+
+@pytest.fixture(scope="module")
+def params(dune):
+    return pl.PlannerParams(pl.PlannerWeights(), dune)
+
+
+def _padded(points, valid=None, velocities=None, step_index=None):
+    """The padded arguments that :class:`Planner` passes (same jit signature: one compile)."""
+    n, m = len(points), CFG.max_input_points
+    P = np.zeros((m, 2), np.float32)
+    V = np.zeros((m, 2), np.float32)
+    S = np.full((m,), -1, np.int32)
+    M = np.zeros((m,), bool)
+    P[:n] = points
+    M[:n] = True if valid is None else valid
+    if velocities is not None:
+        V[:n] = velocities
+    if step_index is not None:
+        S[:n] = step_index
+    return P, M, V, np.ones((m,), np.float32), S
+
+
+def _euler(pose, action, dt=0.1):
+    x, y, th = pose
+    v, w = action
+    return np.array([x + dt * v * math.cos(th), y + dt * v * math.sin(th), th + dt * w])
+
+
+def _true_clearance(pose, points):
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    R = np.array([[c, -s], [s, c]])
+    local = (np.asarray(points) - pose[:2]) @ R  # R^T (o - p) row-wise
+    return float(np.min(point_polygon_distance(local, ROBOT.vertex_array)))
+
+
+def _closed_loop(planner, pose, points=None, steps=200):
+    pose = np.asarray(pose, np.float64)
+    actions, clearances = [], []
+    out = None
+    for _ in range(steps):
+        out = planner.step(pose, points)
+        if bool(out.arrived):
+            break
+        a = np.asarray(out.action, np.float64)
+        assert np.all(np.isfinite(a))
+        actions.append(a)
+        pose = _euler(pose, a)
+        if points is not None:
+            clearances.append(_true_clearance(pose, points))
+    return pose, out, np.array(actions), np.array(clearances)
+
+
+def test_pure_tracking_reaches_route_end(dune):
+    planner = pl.Planner(dune=dune)
+    planner.set_path([[6.0, 0.0, 0.0]], pose=[0.0, 0.0, 0.0])
+    pose, out, actions, _ = _closed_loop(planner, [0.0, 0.0, 0.0], None, steps=150)
+    assert bool(out.arrived) and bool(out.stopped)
+    assert np.hypot(pose[0] - 6.0, pose[1]) <= CFG.arrive_threshold
+    assert np.max(actions[:, 0]) <= CFG.max_speed[0] + 1e-4
+    np.testing.assert_array_equal(np.asarray(out.action), 0.0)
+    assert np.isinf(float(out.min_distance))
+
+
+def test_lateral_offset_final_approach_converges(dune):
+    """The reference parks 0.2-0.8 m next to the goal; ours must reach the 0.1 m threshold."""
+    planner = pl.Planner(dune=dune)
+    planner.set_path([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0]])
+    planner.reset([3.5, 0.6, 0.0])
+    pose, out, _, _ = _closed_loop(planner, [3.5, 0.6, 0.0], None, steps=250)
+    assert bool(out.arrived), pose
+    assert np.hypot(pose[0] - 5.0, pose[1]) <= CFG.arrive_threshold
+
+
+def test_obstacle_on_route_is_avoided(dune):
+    # A round obstacle (radius 1 m) inside the corridor the 2 m wide robot sweeps along the route,
+    # centred 1.2 m off the line. Known limitation (the reference's failure 4): an obstacle that
+    # lies entirely within the span of the robot's flat front (|y| < 1 m) is a local minimum, the
+    # NRMP obstacle rows (lambda fixed, position only) then push the robot straight back and it
+    # parks at d_max in front of it.
+    ang = np.linspace(0, 2 * np.pi, 40, endpoint=False)
+    obstacle = np.stack([7.0 + np.cos(ang), 1.2 + np.sin(ang)], axis=1)
+    planner = pl.Planner(dune=dune)
+    planner.set_path([[14.0, 0.0, 0.0]], pose=[0.0, 0.0, 0.0])
+    pose, out, _, clear = _closed_loop(planner, [0.0, 0.0, 0.0], obstacle, steps=300)
+    assert bool(out.arrived), pose
+    assert clear.min() > 0.0
+    assert np.hypot(pose[0] - 14.0, pose[1]) <= CFG.arrive_threshold
+
+
+def test_reverse_speed_limit(dune):
+    # The goal lies behind the robot and a wall is right in front of it.
+    wall = np.stack([np.full(30, 1.2), np.linspace(-3, 3, 30)], axis=1)
+    planner = pl.Planner(dune=dune)
+    planner.set_path([[0.0, 0.0, 0.0], [-4.0, 0.0, 0.0]])
+    planner.reset([0.0, 0.0, 0.0])
+    _, _, actions, clear = _closed_loop(planner, [0.0, 0.0, 0.0], wall, steps=60)
+    assert actions[:, 0].min() >= -CFG.max_reverse_speed - 1e-3
+    assert clear.min() > 0.0
+
+
+def test_escape_instead_of_freezing(dune):
+    """Clearance below collision_threshold: keep moving to a larger clearance, no frozen zero."""
+    wall = np.stack([np.full(40, 0.85), np.linspace(-3, 3, 40)], axis=1)  # 5 cm in front
+    planner = pl.Planner(dune=dune)
+    planner.set_path([[10.0, 0.0, 0.0]], pose=[0.0, 0.0, 0.0])
+    pose = np.zeros(3)
+    c0 = _true_clearance(pose, wall)
+    out = planner.step(pose, wall)
+    assert bool(out.stats.danger) and not bool(out.stopped)
+    assert np.any(np.abs(np.asarray(out.action)) > 1e-3)
+    assert abs(float(out.action[0])) <= CFG.escape_speed + 1e-6
+    pose = _euler(pose, np.asarray(out.action, np.float64))
+    assert _true_clearance(pose, wall) >= c0 - 1e-3
+    for _ in range(10):
+        out = planner.step(pose, wall)
+        pose = _euler(pose, np.asarray(out.action, np.float64))
+    assert _true_clearance(pose, wall) > CFG.collision_threshold
+
+
+def test_boundary_errors(dune):
+    planner = pl.Planner(dune=dune)
+    with pytest.raises(ValueError, match="set_path"):
+        planner.step([0, 0, 0], None)
+    planner.set_path([[5.0, 0.0, 0.0]], pose=[0.0, 0.0, 0.0])
+    with pytest.raises(ValueError, match="NaN"):
+        planner.step([0.0, np.nan, 0.0], None)
+    with pytest.raises(ValueError, match="pose"):
+        planner.step([0.0, 0.0], None)
+    with pytest.raises(ValueError, match=r"points must have shape \(N, 2\)"):
+        planner.step([0, 0, 0], np.zeros((4, 3)))
+    with pytest.raises(ValueError, match="velocities"):
+        planner.step([0, 0, 0], np.zeros((4, 2)), velocities=np.zeros((3, 2)))
+    with pytest.raises(ValueError, match="step_index"):
+        planner.step([0, 0, 0], np.zeros((2, 2)) + 5, step_index=[0, 11])
+    with pytest.raises(ValueError, match="NaN"):
+        planner.set_path([[np.nan, 0.0, 0.0]])
+    with pytest.raises(ValueError, match="another robot"):
+        pl.Planner(robot=make_robot(length=1.0, width=1.0), dune=dune)
+    # NaN points are dropped at the boundary: same result as without them.
+    pts = np.array([[4.0, 1.5], [np.nan, 1.0], [3.0, np.inf]])
+    planner.reset([0.0, 0.0, 0.0])
+    a = planner.step([0, 0, 0], pts)
+    planner.reset([0.0, 0.0, 0.0])
+    b = planner.step([0, 0, 0], pts[:1])
+    np.testing.assert_allclose(np.asarray(a.action), np.asarray(b.action), atol=1e-6)
+
+
+def test_nan_points_inside_jit_are_masked(params):
+    path = pl.make_path(CFG, [[0, 0, 0], [10, 0, 0]])
+    state = pl.init_state(CFG, path, jnp.zeros(3))
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-6, 6, (64, 2)).astype(np.float32)
+    pts[np.hypot(pts[:, 0], pts[:, 1]) < 1.6] += 3.0
+    bad = pts.copy()
+    bad[::7] = np.nan
+    bad[3, 1] = np.inf
+    vel = np.zeros((64, 2), np.float32)
+    vel[5] = np.nan
+    ref_valid = np.all(np.isfinite(bad), axis=1)
+    ref_valid[5] = False
+    pose = jnp.zeros(3)
+    out = pl.step_jit(params, CFG, state, pose, *_padded(bad, velocities=vel))
+    clean = np.where(ref_valid[:, None], bad, 0.0)
+    ref = pl.step_jit(params, CFG, state, pose, *_padded(clean, valid=ref_valid))
+    for leaf in jax.tree.leaves((out.action, out.opt_controls, out.min_distance, out.stats.nrmp)):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    np.testing.assert_allclose(np.asarray(out.action), np.asarray(ref.action), atol=1e-5)
+    assert int(out.stats.num_points) == int(ref_valid.sum())
+
+
+def test_no_recompile_when_point_count_changes(dune):
+    planner = pl.Planner(dune=dune)
+    planner.set_path([[5.0, 0.0, 0.0]], pose=[0.0, 0.0, 0.0])
+    planner.step([0, 0, 0], np.array([[3.0, 2.0]]))
+    size = pl.step_jit._cache_size()
+    rng = np.random.default_rng(1)
+    for n in (0, 7, 150, 700):
+        planner.step([0.1, 0, 0], rng.uniform(2, 8, (n, 2)))
+    assert pl.step_jit._cache_size() == size
+
+
+def test_downsampling_and_step_index(params):
+    path = pl.make_path(CFG, [[0, 0, 0], [10, 0, 0]])
+    state = pl.init_state(CFG, path, jnp.zeros(3))
+    pts = np.random.default_rng(2).uniform(3, 9, (300, 2))
+    out = pl.step_jit(params, CFG, state, jnp.zeros(3), *_padded(pts))
+    assert int(out.stats.num_points) == 300
+    assert int(out.stats.num_dune_points) == CFG.dune_max_num
+    # Only time-indexed (predicted) points: no clearance at the current pose, still a plan.
+    out = pl.step_jit(params, CFG, state, jnp.zeros(3), *_padded(pts, step_index=5))
+    assert np.isinf(float(out.min_distance))
+    assert np.all(np.isfinite(np.asarray(out.action)))
+
+
+def test_vmap_over_a_batch_of_states(params):
+    path = pl.make_path(CFG, [[0, 0, 0], [10, 0, 0]])
+    poses = jnp.stack([jnp.array([0.2 * i, 0.1 * (i - 4), 0.05 * i]) for i in range(8)])
+    states = jax.vmap(lambda p: pl.init_state(CFG, path, p))(poses)
+    pts = jnp.asarray([[5.0, 0.5], [6.0, -1.0], [4.0, 2.0]])
+    mask = jnp.ones((3,), bool)
+    batched = jax.jit(jax.vmap(lambda s, p: pl.step(params, CFG, s, p, pts, mask)))(states, poses)
+    assert batched.action.shape == (8, 2)
+    assert batched.opt_states.shape == (8, CFG.receding + 1, 3)
+    one = pl.step_jit(params, CFG, jax.tree.map(lambda x: x[3], states), poses[3], pts, mask)
+    np.testing.assert_allclose(np.asarray(batched.action[3]), np.asarray(one.action), atol=1e-3)
+    assert np.all(np.isfinite(np.asarray(batched.action)))
+
+
+def test_planner_config_group_and_strict_keys(dune, tmp_path):
+    raw = yaml.safe_load((CONFIGS / "neupan.yaml").read_text())
+    robot = yaml.safe_load((CONFIGS.parent / "robot" / "diff.yaml").read_text())
+    planner = pl.Planner.from_dict(raw, robot)
+    assert planner.cfg == pl.PlannerConfig()
+    assert planner.params.weights == pl.PlannerWeights()
+    with pytest.raises(ConfigError, match="recedng"):
+        pl.Planner.from_dict({"recedng": 10})
+    with pytest.raises(ConfigError, match="etaa"):
+        pl.Planner.from_dict({"weights": {"etaa": 1.0}})
+    with pytest.raises(FileNotFoundError, match="train_dune"):
+        pl.Planner.from_dict({}, checkpoint=tmp_path / "missing")
