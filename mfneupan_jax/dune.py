@@ -37,6 +37,7 @@ with ``lam = -R G^T mu``, minimised by Adam with a cosine-decayed rate.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 import math
@@ -213,15 +214,25 @@ def _in_dim(cfg: DuneConfig, num_edges: int) -> int:
     return 2 + (num_edges if cfg.features == "margins" else 0)
 
 
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def _init_state(in_dim: int, out_dim: int, cfg: DuneConfig, key):
+    # Jitted: eager construction dispatches (and compiles) every initialiser op separately.
+    return nnx.split(_MLP(in_dim, out_dim, cfg, rngs=nnx.Rngs(params=key)))[1]
+
+
+def _abstract(in_dim: int, out_dim: int, cfg: DuneConfig):
+    """The network's graphdef and abstract state, without computing any weights."""
+    return nnx.split(nnx.eval_shape(lambda: _MLP(in_dim, out_dim, cfg, rngs=nnx.Rngs(params=0))))
+
+
 def init_dune(robot: Robot, cfg: DuneConfig = DuneConfig(), key: jax.Array | None = None) -> DuneParams:
     """Freshly initialised DUNE for ``robot`` (``key`` defaults to ``PRNGKey(0)``)."""
     if key is None:
         key = jax.random.PRNGKey(0)
     E = robot.num_edges
-    model = _MLP(_in_dim(cfg, E), E, cfg, rngs=nnx.Rngs(params=key))
-    graphdef, state = nnx.split(model)
+    graphdef, _ = _abstract(_in_dim(cfg, E), E, cfg)
     return DuneParams(
-        state=state,
+        state=_init_state(_in_dim(cfg, E), E, cfg, key),
         G=jnp.asarray(robot.G, jnp.float32),
         h=jnp.asarray(robot.h, jnp.float32),
         graphdef=graphdef,
@@ -329,6 +340,7 @@ def dual_labels(points, G, h) -> tuple[jax.Array, jax.Array]:
     return mu, dist
 
 
+@functools.partial(jax.jit, static_argnums=(0, 1))
 def sample_points(robot: Robot, cfg: DuneTrainConfig, key: jax.Array) -> jax.Array:
     """``(num_points, 2)`` training points outside ``robot`` (uniform plus a dense near band)."""
     G = jnp.asarray(robot.G, jnp.float32)
@@ -574,10 +586,19 @@ def load_dune(directory=None) -> tuple[DuneParams, dict]:
 
     cfg = from_dict(DuneConfig, meta["net"])
     robot = make_robot(vertices=meta["robot"]["vertices"])
-    params = init_dune(robot, cfg, jax.random.PRNGKey(0))
+    E = robot.num_edges
+    graphdef, state = _abstract(_in_dim(cfg, E), E, cfg)
     pure = flax.serialization.msgpack_restore(wfile.read_bytes())
-    template = nnx.to_pure_dict(params.state)
-    pure = jax.tree.map(lambda t, v: jnp.asarray(v, t.dtype).reshape(t.shape), template, pure)
-    state = params.state
+    template = nnx.to_pure_dict(state)
+    if jax.tree.structure(template) != jax.tree.structure(pure):
+        raise ValueError(f"{wfile} does not match the architecture in {mfile}")
+    pure = jax.tree.map(lambda t, v: jnp.asarray(np.asarray(v).reshape(t.shape), t.dtype), template, pure)
     nnx.replace_by_pure_dict(state, pure)
-    return params.replace(state=state), meta
+    params = DuneParams(
+        state=state,
+        G=jnp.asarray(robot.G, jnp.float32),
+        h=jnp.asarray(robot.h, jnp.float32),
+        graphdef=graphdef,
+        cfg=cfg,
+    )
+    return params, meta
