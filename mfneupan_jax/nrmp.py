@@ -51,7 +51,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jax.scipy.linalg import cho_factor, cho_solve, solve_triangular
+from jax.scipy.linalg import cho_factor, cho_solve, lu_factor, lu_solve, solve_triangular
 
 from mfneupan_jax.robot import linearize
 
@@ -87,6 +87,10 @@ class NRMPConfig:
       alpha: over-relaxation in ``(0, 2)``.
       scaling_iters: Ruiz equilibration passes (0 disables scaling).
       unroll: ``lax.scan`` unroll factor of the inner iteration loop.
+      polish_steps: active-set polishing rounds after ADMM (0 disables polishing).
+      polish_delta: regularization of the polishing KKT system (refined away).
+      polish_refine: iterative-refinement steps per polishing solve.
+      polish_tol: tolerance (scaled space) for accepting the polished solution.
     """
 
     horizon: int = 10
@@ -98,11 +102,15 @@ class NRMPConfig:
     iterations: int = 200
     stages: int = 4
     rho: float = 0.1
-    rho_hinge_factor: float = 1.0
+    rho_hinge_factor: float = 0.1
     sigma: float = 1e-6
     alpha: float = 1.6
     scaling_iters: int = 10
     unroll: int = 1
+    polish_steps: int = 2
+    polish_delta: float = 1e-6
+    polish_refine: int = 3
+    polish_tol: float = 1e-4
 
     def __post_init__(self):
         if self.horizon < 1 or self.max_points < 0:
@@ -154,6 +162,7 @@ class NRMPStats(NamedTuple):
     objective: jax.Array  # objective() at the returned (s, u, d)
     rho: jax.Array  # final rho multiplier
     constraint_violation: jax.Array  # max violation of the hard bounds by the returned u, d
+    polished: jax.Array  # bool, the polished (active-set) solution was accepted
 
 
 class NRMPWarm(NamedTuple):
@@ -351,6 +360,64 @@ def _prox(v, lo, hi, c, b, rho, is_hinge):
     return jnp.where(is_hinge, z_h, z_box)
 
 
+
+def _polish(cfg: NRMPConfig, P, q, A, lo, hi, c, b, up, low, act_h, n_box):
+    """OSQP-style solution polishing with primal-dual active-set rounds (scaled space).
+
+    Given a guess of the active box rows (``up``/``low``) and of the active hinge rows, solves
+    the equality-constrained QP ``min 1/2 x^T H x + g^T x  s.t. A_act x = bound`` (``H``, ``g``
+    include the active hinge quadratics) from its KKT system, regularized by ``delta`` and
+    iteratively refined, then re-guesses the active set from the primal-dual solution
+    (Hintermueller-Ito-Kunisch) and repeats. Returns the last ``(x, nu)`` and whether it is a
+    valid optimum: feasible, multipliers of the right sign, hinge set consistent.
+    """
+    n = P.shape[0]
+    dtype = P.dtype
+    Ab, Ah = A[:n_box], A[n_box:]
+    lo_b, hi_b = lo[:n_box], hi[:n_box]
+    c_h, b_h = c[n_box:], b[n_box:]
+    delta = jnp.asarray(cfg.polish_delta, dtype)
+    eye_n = jnp.eye(n, dtype=dtype)
+
+    def kkt_solve(up, low, act_h):
+        act = up | low
+        actf = act.astype(dtype)
+        ch = c_h * act_h.astype(dtype)
+        H = P + Ah.T @ (ch[:, None] * Ah)
+        g = q + Ah.T @ (ch * b_h)
+        Aa = actf[:, None] * Ab
+        bnd = jnp.where(up, hi_b, jnp.where(low, lo_b, 0.0))
+        K_true = jnp.block([[H, Aa.T], [Aa, jnp.diag(1.0 - actf)]])
+        K_reg = K_true + jnp.diag(jnp.concatenate([delta * jnp.ones((n,), dtype), -delta * actf]))
+        rhs = jnp.concatenate([-g, bnd])
+        lu = lu_factor(K_reg)
+        sol = lu_solve(lu, rhs)
+        for _ in range(cfg.polish_refine):  # static, tiny
+            sol = sol + lu_solve(lu, rhs - K_true @ sol)
+        return sol[:n], sol[n:]
+
+    def round_(carry, _):
+        up, low, act_h = carry
+        x, nu = kkt_solve(up, low, act_h)
+        r = Ab @ x
+        up_n = nu + (r - hi_b) > 0.0
+        low_n = (nu + (r - lo_b) < 0.0) & ~up_n
+        act_hn = (Ah @ x + b_h < 0.0) & (c_h > 0.0)
+        return (up_n, low_n, act_hn), (x, nu, up, low, act_h)
+
+    (_, _, _), (xs, nus, ups, lows, acts) = lax.scan(
+        round_, (up, low, act_h), None, length=cfg.polish_steps
+    )
+    x, nu, up, low, act_h = xs[-1], nus[-1], ups[-1], lows[-1], acts[-1]
+    tol = jnp.asarray(cfg.polish_tol, dtype)
+    r = Ab @ x
+    g_h = Ah @ x + b_h
+    feasible = jnp.all((r >= lo_b - tol) & (r <= hi_b + tol))
+    signs = jnp.all(jnp.where(up, nu >= -tol, True) & jnp.where(low, nu <= tol, True))
+    hinge_ok = jnp.all(jnp.where(act_h, g_h <= tol, (g_h >= -tol) | (c_h <= 0.0)))
+    valid = feasible & signs & hinge_ok & jnp.all(jnp.isfinite(x))
+    return x, nu, valid
+
 def solve(
     cfg: NRMPConfig, weights: NRMPWeights, problem: NRMPProblem, warm: NRMPWarm | None = None
 ) -> NRMPSolution:
@@ -434,6 +501,22 @@ def solve(
         stage, (x, z, y, warm.rho_scale.astype(dtype)), jnp.arange(cfg.stages)
     )
 
+    polished = jnp.zeros((), bool)
+    if cfg.polish_steps > 0:
+        # Active-set guess from the ADMM iterate (OSQP's rule: z + y/rho outside the box).
+        rho = rho_rows * rho_scale
+        w_ = lax.stop_gradient(z + y / rho)
+        up0 = (w_ > hi)[:n_box]
+        low0 = (w_ < lo)[:n_box] & ~up0
+        act_h0 = ((w_ + b) < 0.0)[n_box:] & (c[n_box:] > 0.0)
+        x_p, nu_p, polished = _polish(cfg, P, q, A, lo, hi, c, b, up0, low0, act_h0, n_box)
+        x = jnp.where(polished, x_p, x)
+        ax = A @ x
+        y_h = c * jnp.minimum(ax + b, 0.0)
+        y_p = jnp.concatenate([nu_p, y_h[n_box:]])
+        z = jnp.where(polished, jnp.where(is_hinge, ax, jnp.clip(ax, lo, hi)), z)
+        y = jnp.where(polished, y_p, y)
+
     # Unscale.
     x_u = D * x
     z_u = z / E
@@ -453,6 +536,7 @@ def solve(
         objective=objective(cfg, weights, problem, s, u, d),
         rho=rho_scale * cfg.rho,
         constraint_violation=viol,
+        polished=polished,
     )
     return NRMPSolution(s=s, u=u, d=d, warm=NRMPWarm(x_u, z_u, y_u, rho_scale), stats=stats)
 
