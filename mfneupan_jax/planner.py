@@ -27,11 +27,14 @@ One control step (:func:`step`)
    ``t = 0..T``, transform to the robot frame at ``s_bar_t`` and run DUNE on the whole
    ``(T+1, N_d, 2)`` batch; for ``t = 1..T`` keep the ``K`` points of smallest estimated distance
    (``lax.top_k``; invalid points have distance ``+inf`` and are masked), with
-   ``lambda = -R(th_bar_t) G^T mu`` and ``mu^T h``; solve NRMP; the new nominal is the rollout of
+   ``lambda = -R(th_bar_t) G^T mu``, ``mu^T h`` and the heading sensitivity
+   ``lam_th = mu^T G (q_y, -q_x)`` (the derivative of ``mu^T (G R(th)^T (o - p) - h)`` in ``th``,
+   used by NRMP when it supports it, so the obstacle rows are the first-order model of the
+   estimate in the whole pose); solve NRMP; the new nominal is the rollout of
    the NRMP controls. If the nominal moved less than ``iter_threshold`` (max over ``k`` of
    ``||s_new_k - s_bar_k||``), the remaining iterations are masked out (their result is discarded).
-5. *Output policy*: ``v_out = a v_prev + (1 - a) v*`` (``a = v_filter``, 0 disables), ``w`` clipped
-   to ``+-w_clip``, then the stop policy below. The executed action is ``u_prev`` of the next
+5. *Output policy*: ``v_out = a v_prev + (1 - a) v*`` (``a = v_filter``, 0 disables) clipped to
+   ``[-max_reverse_speed, max_speed[0]]``, ``w`` clipped to ``+-w_clip``, then the stop policy below. The executed action is ``u_prev`` of the next
    NRMP solve.
 
 Stop / escape policy (replaces the reference's "output zero below 0.1 m", which freezes the
@@ -116,6 +119,9 @@ class PlannerConfig:
       v_filter: low-pass coefficient ``a`` on ``v`` in ``[0, 1)``; 0 disables.
       w_clip: ``|w|`` clip of the output (rad/s).
       nrmp_*: solver options of :class:`mfneupan_jax.nrmp.NRMPConfig`.
+      heading_sensitivity: also pass NRMP ``lam_th = d(estimate)/d(th)`` (when its problem has
+        that field), so the obstacle rows see that turning moves the robot's edges; without it an
+        obstacle within the span of the flat front is a local minimum (see module docstring).
     """
 
     receding: int = 10
@@ -147,6 +153,7 @@ class PlannerConfig:
     nrmp_sigma: float = 1e-6
     nrmp_alpha: float = 1.6
     nrmp_scaling_iters: int = 10
+    heading_sensitivity: bool = True
 
     def __post_init__(self):
         if self.receding < 1 or self.step_time <= 0:
@@ -464,7 +471,10 @@ def step(
         mu = dune_mu(dune, q)  # (T+1, N_d, E)
         dist = jnp.sum(mu * (q @ dune.G.T - dune.h[None, None, :]), axis=-1)
         dist = jnp.where(step_valid & jnp.isfinite(dist), dist, jnp.inf)
-        return mu, dist
+        # Heading sensitivity of the estimate (mu fixed): d/dth R(th)^T (o - p) = (q_y, -q_x).
+        dq = jnp.stack([q[..., 1], -q[..., 0]], axis=-1)
+        lam_th = jnp.sum(mu * (dq @ dune.G.T), axis=-1)
+        return (mu, lam_th), dist
 
     def problem_for(s_bar, u_bar, mu, dist):
         d = dist[1:]
@@ -472,7 +482,9 @@ def step(
         sel_mask = jnp.isfinite(neg)
         gather = lambda a: jnp.take_along_axis(a, sel.reshape(sel.shape + (1,) * (a.ndim - 2)), axis=1)  # noqa: E731
         o = gather(world[1:])  # (T, k, 2)
+        mu, lam_th = mu
         m = gather(mu[1:])  # (T, k, E)
+        g = jnp.take_along_axis(lam_th[1:], sel, axis=1)
         R = rotation(s_bar[1:, 2])  # (T, 2, 2)
         lam = -jnp.einsum("tij,tkj->tki", R, m @ dune.G)
         mu_h = m @ dune.h
@@ -481,15 +493,18 @@ def step(
             padw = ((0, 0), (0, K - k_sel))
             o = jnp.pad(o, padw + ((0, 0),))
             lam = jnp.pad(lam, padw + ((0, 0),))
-            mu_h, w = jnp.pad(mu_h, padw), jnp.pad(w, padw)
+            mu_h, w, g = jnp.pad(mu_h, padw), jnp.pad(w, padw), jnp.pad(g, padw)
             sel_mask = jnp.pad(sel_mask, padw)
         o = jnp.where(sel_mask[..., None], o, 0.0)
         lam = jnp.where(sel_mask[..., None], lam, 0.0)
         mu_h = jnp.where(sel_mask, mu_h, 0.0)
+        extra = {}
+        if cfg.heading_sensitivity and "lam_th" in nrmp_lib.NRMPProblem._fields:
+            extra["lam_th"] = jnp.where(sel_mask, g, 0.0)
         return nrmp_lib.NRMPProblem(
             s0=pose, s_bar=s_bar, u_bar=u_bar, s_ref=ref.s_ref, v_ref=ref.v_ref,
             u_prev=state.last_action.astype(dtype), points=o, lam=lam, mu_h=mu_h,
-            weights=jnp.where(sel_mask, w, 0.0), mask=sel_mask,
+            weights=jnp.where(sel_mask, w, 0.0), mask=sel_mask, **extra,
         )
 
     # 4. PAN.
@@ -522,7 +537,10 @@ def step(
     # 5. Output policy.
     u_star = sol.u[0]
     a = cfg.v_filter
-    v_out = a * state.last_action[0] + (1.0 - a) * u_star[0]
+    # The solver meets its bounds to its tolerance; the command meets them exactly.
+    v_out = jnp.clip(
+        a * state.last_action[0] + (1.0 - a) * u_star[0], -cfg.max_reverse_speed, cfg.max_speed[0]
+    )
     w_out = jnp.clip(u_star[1], -cfg.w_clip, cfg.w_clip)
     action = jnp.stack([v_out, w_out]).astype(dtype)
 

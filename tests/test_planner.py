@@ -116,6 +116,20 @@ def test_obstacle_on_route_is_avoided(dune):
     assert np.hypot(pose[0] - 14.0, pose[1]) <= CFG.arrive_threshold
 
 
+@pytest.mark.skipif(
+    "lam_th" not in pl.nrmp_lib.NRMPProblem._fields, reason="NRMP without heading sensitivity"
+)
+def test_centred_obstacle_no_local_minimum(dune):
+    """With the heading sensitivity in the obstacle rows, a centred obstacle is passed too."""
+    ang = np.linspace(0, 2 * np.pi, 40, endpoint=False)
+    obstacle = np.stack([7.0 + 0.5 * np.cos(ang), 0.5 * np.sin(ang)], axis=1)
+    planner = pl.Planner(dune=dune)
+    planner.set_path([[14.0, 0.0, 0.0]], pose=[0.0, 0.0, 0.0])
+    pose, out, _, clear = _closed_loop(planner, [0.0, 0.0, 0.0], obstacle, steps=300)
+    assert bool(out.arrived), pose
+    assert clear.min() > 0.0
+
+
 def test_reverse_speed_limit(dune):
     # The goal lies behind the robot and a wall is right in front of it.
     wall = np.stack([np.full(30, 1.2), np.linspace(-3, 3, 30)], axis=1)
@@ -123,7 +137,8 @@ def test_reverse_speed_limit(dune):
     planner.set_path([[0.0, 0.0, 0.0], [-4.0, 0.0, 0.0]])
     planner.reset([0.0, 0.0, 0.0])
     _, _, actions, clear = _closed_loop(planner, [0.0, 0.0, 0.0], wall, steps=60)
-    assert actions[:, 0].min() >= -CFG.max_reverse_speed - 1e-3
+    assert actions[:, 0].min() >= -CFG.max_reverse_speed - 1e-6
+    assert actions[:, 0].min() < -0.5  # it does reverse here (towards the goal)
     assert clear.min() > 0.0
 
 

@@ -30,6 +30,7 @@ nrmp_rho_hinge_factor: 1.0
 nrmp_sigma: 1.0e-6
 nrmp_alpha: 1.6
 nrmp_scaling_iters: 10
+heading_sensitivity: true  # NRMP sees d(clearance)/d(heading) (needs nrmp lam_th support)
 weights:
   q_s: 0.4
   p_u: 0.4
