@@ -89,6 +89,14 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 
+_NRMP_DEFAULT = nrmp_lib.NRMPConfig()
+_NRMP_FIELDS = {f.name for f in dataclasses.fields(nrmp_lib.NRMPConfig)}
+_NRMP_SOLVER_OPTIONS = (
+    "iterations", "stages", "rho", "rho_hinge_factor", "sigma", "alpha", "scaling_iters",
+    "polish_steps",
+)
+
+
 @dataclasses.dataclass(frozen=True)
 class PlannerConfig:
     """Static planner settings (hashable: a static argument of ``jax.jit``).
@@ -118,7 +126,7 @@ class PlannerConfig:
       escape_speed: speed cap (m/s) while in danger.
       v_filter: low-pass coefficient ``a`` on ``v`` in ``[0, 1)``; 0 disables.
       w_clip: ``|w|`` clip of the output (rad/s).
-      nrmp_*: solver options of :class:`mfneupan_jax.nrmp.NRMPConfig`.
+      nrmp_*: solver options of :class:`mfneupan_jax.nrmp.NRMPConfig` (same defaults).
       heading_sensitivity: also pass NRMP ``lam_th = d(estimate)/d(th)`` (when its problem has
         that field), so the obstacle rows see that turning moves the robot's edges; without it an
         obstacle within the span of the flat front is a local minimum (see module docstring).
@@ -146,13 +154,15 @@ class PlannerConfig:
     escape_speed: float = 0.5
     v_filter: float = 0.0
     w_clip: float = 3.0
-    nrmp_iterations: int = 200
-    nrmp_stages: int = 4
-    nrmp_rho: float = 0.1
-    nrmp_rho_hinge_factor: float = 1.0
-    nrmp_sigma: float = 1e-6
-    nrmp_alpha: float = 1.6
-    nrmp_scaling_iters: int = 10
+    # NRMP solver options: defaults are NRMPConfig's own (see _NRMP_DEFAULT).
+    nrmp_iterations: int = _NRMP_DEFAULT.iterations
+    nrmp_stages: int = _NRMP_DEFAULT.stages
+    nrmp_rho: float = _NRMP_DEFAULT.rho
+    nrmp_rho_hinge_factor: float = _NRMP_DEFAULT.rho_hinge_factor
+    nrmp_sigma: float = _NRMP_DEFAULT.sigma
+    nrmp_alpha: float = _NRMP_DEFAULT.alpha
+    nrmp_scaling_iters: int = _NRMP_DEFAULT.scaling_iters
+    nrmp_polish_steps: int = getattr(_NRMP_DEFAULT, "polish_steps", 0)
     heading_sensitivity: bool = True
 
     def __post_init__(self):
@@ -183,13 +193,11 @@ class PlannerConfig:
             u_min=(-float(self.max_reverse_speed), -float(self.max_speed[1])),
             u_max=(float(self.max_speed[0]), float(self.max_speed[1])),
             a_max=(float(self.max_accel[0]), float(self.max_accel[1])),
-            iterations=self.nrmp_iterations,
-            stages=self.nrmp_stages,
-            rho=self.nrmp_rho,
-            rho_hinge_factor=self.nrmp_rho_hinge_factor,
-            sigma=self.nrmp_sigma,
-            alpha=self.nrmp_alpha,
-            scaling_iters=self.nrmp_scaling_iters,
+            **{
+                name: getattr(self, "nrmp_" + name)
+                for name in _NRMP_SOLVER_OPTIONS
+                if name in _NRMP_FIELDS
+            },
         )
 
 

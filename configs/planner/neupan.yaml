@@ -23,13 +23,7 @@ collision_threshold: 0.1
 escape_speed: 0.5
 v_filter: 0.0
 w_clip: 3.0
-nrmp_iterations: 200
-nrmp_stages: 4
-nrmp_rho: 0.1
-nrmp_rho_hinge_factor: 1.0
-nrmp_sigma: 1.0e-6
-nrmp_alpha: 1.6
-nrmp_scaling_iters: 10
+# NRMP solver options (nrmp_iterations, nrmp_stages, nrmp_rho, ...) default to NRMPConfig's.
 heading_sensitivity: true  # NRMP sees d(clearance)/d(heading) (needs nrmp lam_th support)
 weights:
   q_s: 0.4
