@@ -99,7 +99,7 @@ class NRMPConfig:
     u_min: tuple[float, float] = (-1.0, -3.0)
     u_max: tuple[float, float] = (8.0, 3.0)
     a_max: tuple[float, float] = (8.0, 3.0)
-    iterations: int = 200
+    iterations: int = 400
     stages: int = 4
     rho: float = 0.1
     rho_hinge_factor: float = 0.1
