@@ -37,6 +37,11 @@ Method
    ``lax.scan``. Everything is a static-shape, branch-free computation: jit, vmap and reverse-mode
    autodiff (by unrolling) all work; the preconditioner (scaling, ``rho``) is treated as a
    constant under differentiation (``stop_gradient``), which leaves the fixed point unchanged.
+4. OSQP-style *polishing*: from the active set the ADMM iterate suggests (box rows outside their
+   bounds, hinge rows in their quadratic branch), solve the equality-constrained KKT system
+   (regularized, iteratively refined) for a few primal-dual active-set rounds; accept it only if
+   it is feasible, its multipliers have the right signs and the hinge set is consistent
+   (``stats.polished``), else keep the ADMM iterate. Gradients then flow through that KKT solve.
 
 Warm start: :class:`NRMPWarm` holds the unscaled ``(x, z, y)`` and the ``rho`` multiplier of a
 previous solve; :func:`solve` rescales it for the new problem.
