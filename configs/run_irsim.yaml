@@ -21,3 +21,6 @@ record_trajectory: false
 controller: null       # registry name; null = the planner group choice (neupan, neupan_gtvel, ...)
 progress_bar: true
 log_level: ERROR       # IR-SIM's own logger
+# IR-SIM 2.12.0 reports phantom lidar hits for polygons with a repeated vertex (its random_shape
+# polygons); true: re-cast such returns exactly (counted per episode as phantom_returns).
+repair_phantom_returns: true

@@ -65,6 +65,7 @@ def main(cfg: DictConfig) -> dict:
         gif_dir=str(out.parent) if raw["save_gif"] else None,
         record_trajectory=bool(raw["record_trajectory"]),
         log_level=str(raw["log_level"]),
+        repair_phantom_returns=bool(raw["repair_phantom_returns"]),
     )
     seeds = list(range(int(raw["seed_start"]), int(raw["seed_start"]) + int(raw["episodes"])))
 
@@ -101,6 +102,7 @@ def main(cfg: DictConfig) -> dict:
         "seeds": seeds,
         "max_steps": settings.max_steps,
         "arrive_threshold": settings.arrive_threshold,
+        "repair_phantom_returns": settings.repair_phantom_returns,
         "planner": raw["planner"],
         "robot": raw["robot"],
         "versions": {"ir-sim": irsim.__version__, "jax": jax.__version__, "python": platform.python_version()},

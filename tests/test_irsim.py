@@ -104,7 +104,7 @@ def test_irsim_scan_lands_on_wall(tmp_path):
     world.write_text(WALL_WORLD)
     env = ie.make_env(world, seed=0)
     try:
-        pose, pts, vel = ie._observe(env)
+        pose, pts, vel, _ = ie._observe(env)
         assert len(pts) > 30
         np.testing.assert_allclose(pts[:, 0], 6.0, atol=1e-9)
         np.testing.assert_allclose(vel, 0.0)
@@ -127,7 +127,7 @@ def test_irsim_true_point_velocities_dynamic_world():
     try:
         moving = 0
         for _ in range(30):
-            _, pts, vel = ie._observe(env)
+            _, pts, vel, _ = ie._observe(env)
             if len(pts):
                 own = ie._point_owner(env, pts)
                 geoms = np.asarray([env.obstacle_list[k].geometry for k in own], dtype=object)
@@ -137,6 +137,45 @@ def test_irsim_true_point_velocities_dynamic_world():
                 moving += int(np.sum(np.linalg.norm(vel, axis=1) > 0.05))
             env.step(np.array([[1.0], [0.2]]))
         assert moving > 0
+    finally:
+        env.end(0)
+
+
+PHANTOM_WORLD = """
+world: {width: 20, height: 20, step_time: 0.1, sample_time: 0.1, collision_mode: 'stop'}
+robot:
+  - kinematics: {name: 'diff'}
+    shape: {name: 'rectangle', length: 1.6, width: 2.0}
+    state: [0, 0, 0]
+    goal: [3, 0, 0]
+    sensors:
+      - {type: 'lidar2d', range_min: 0, range_max: 10, angle_range: 3.1415926, number: 100, noise: False}
+obstacle:
+  - number: 1
+    distribution: {name: 'manual'}
+    shape: [{name: 'polygon', vertices: [[3, 4], [3, 4], [5, 4], [5, 6], [3, 6]]}]
+    state: [[0, 0, 0]]
+"""
+
+
+def test_phantom_returns_of_repeated_vertex_are_repaired(tmp_path):
+    # A square with a repeated vertex: IR-SIM 2.12.0 reports hits in free space on most beams.
+    import shapely
+
+    world = tmp_path / "phantom.yaml"
+    world.write_text(PHANTOM_WORLD)
+    env = ie.make_env(world, seed=0)
+    try:
+        square = shapely.box(3, 4, 5, 6)
+        _, raw, _, n_raw = ie._observe(env, repair=False)
+        _, pts, vel, n_rep = ie._observe(env, repair=True)
+        assert n_raw == 0 and n_rep > 0
+        assert shapely.distance(shapely.points(raw), square).max() > 1.0  # the simulator's phantoms
+        assert len(pts) > 5 and shapely.distance(shapely.points(pts), square).max() < 1e-9
+        # exact returns: the square spans bearings atan2(4, 5) .. atan2(6, 3) from the origin
+        bearing = np.arctan2(pts[:, 1], pts[:, 0])
+        assert bearing.min() >= math.atan2(4, 5) - 0.04 and bearing.max() <= math.atan2(6, 3) + 0.04
+        np.testing.assert_allclose(vel, 0.0)
     finally:
         env.end(0)
 

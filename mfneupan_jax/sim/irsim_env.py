@@ -28,6 +28,11 @@ waypoint is dropped when it coincides with the start), or ``[start, env goal]`` 
 min_clearance_m is the exact minimum Euclidean distance between the robot polygon and every
 obstacle shape over the episode, from IR-SIM's shapely geometry (0 while in contact).
 
+Phantom returns: IR-SIM 2.12.0's ray caster reports hits on a zero-length polygon edge (a
+repeated vertex, which its ``random_shape`` polygons can have) for every beam, at the projection
+of that vertex on the beam: points in free space, often centimetres from the sensor. By default
+each return is checked against the obstacle shapes and a return on none is re-cast exactly.
+
 Controllers plug in through a tiny protocol (``reset``/``act``) and a registry name -> factory;
 IR-SIM is imported lazily so the rest of the library works without the ``irsim`` extra.
 """
@@ -383,18 +388,66 @@ def _robot_pose(env) -> np.ndarray:
     return np.asarray(env.robot.state, dtype=np.float64).reshape(-1)[:3].copy()
 
 
-def _observe(env) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """World points, their true velocities, and the robot pose from the robot's first lidar."""
+def _observe(env, repair: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """World points, their true velocities, the robot pose, and the number of repaired beams.
+
+    With ``repair``, every return is checked against the obstacle shapes and a return that lies
+    on no obstacle (a phantom) is re-cast exactly with shapely: IR-SIM 2.12.0's ray caster treats
+    a zero-length polygon edge (a repeated vertex, which ``random_shape`` polygons can have) as
+    collinear with every beam and reports a hit at the projection of that vertex on the beam,
+    often a few centimetres from the sensor.
+    """
     pose = _robot_pose(env)
     lidar = env.robot.lidar
     scan = env.get_lidar_scan()
     n = len(scan["ranges"])
     angles = np.linspace(scan["angle_min"], scan["angle_max"], n)
+    offset = lidar.get_offset()
     pts, idx = scan_to_world_points(
-        scan["ranges"], angles, pose, scan["range_max"], lidar.get_offset(), scan.get("valid")
+        scan["ranges"], angles, pose, scan["range_max"], offset, scan.get("valid")
     )
     vel = np.asarray(scan["velocity"], dtype=np.float64).reshape(2, n).T[idx]
-    return pose, pts, vel
+    repaired = 0
+    if repair and len(pts):
+        pts, vel, repaired = _repair_phantoms(env, pose, pts, vel, angles[idx], offset, scan)
+    return pose, pts, vel, repaired
+
+
+def _repair_phantoms(env, pose, pts, vel, beam_angles, offset, scan, tol=1e-6):
+    import shapely  # noqa: PLC0415 - comes with irsim
+
+    obs = [o for o in env.obstacle_list if getattr(o, "_geometry_valid", True)]
+    if not obs:
+        return pts[:0], vel[:0], len(pts)
+    geoms = np.asarray([o.geometry for o in obs], dtype=object)
+    d = shapely.distance(shapely.points(pts)[:, None], geoms[None, :])
+    bad = np.flatnonzero(d.min(axis=1) > tol)
+    if bad.size == 0:
+        return pts, vel, 0
+    sensing = [k for k, o in enumerate(obs) if not o.unobstructed]
+    x, y, th = pose
+    ox, oy, oth = (float(v) for v in np.asarray(offset, dtype=np.float64).reshape(-1)[:3])
+    origin = np.array([x + np.cos(th) * ox - np.sin(th) * oy, y + np.sin(th) * ox + np.cos(th) * oy])
+    o_pt = shapely.Point(origin)
+    keep = np.ones(len(pts), dtype=bool)
+    pts, vel = pts.copy(), vel.copy()
+    rmax = float(scan["range_max"])
+    for i in bad:
+        a = th + oth + beam_angles[i]
+        ray = shapely.LineString([origin, origin + rmax * np.array([np.cos(a), np.sin(a)])])
+        best, best_k = rmax, -1
+        for k in sensing:
+            hit = ray.intersection(geoms[k])
+            if not hit.is_empty:
+                r = float(o_pt.distance(hit))
+                if 1e-9 < r < best:
+                    best, best_k = r, k
+        if best_k < 0 or best >= rmax:
+            keep[i] = False
+            continue
+        pts[i] = origin + best * np.array([np.cos(a), np.sin(a)])
+        vel[i] = np.asarray(obs[best_k].velocity_xy, dtype=np.float64).reshape(2)
+    return pts[keep], vel[keep], int(bad.size)
 
 
 # --------------------------------------------------------------------------------------------
@@ -470,7 +523,12 @@ def _point_owner(env, points: np.ndarray) -> np.ndarray:
 
 @dataclasses.dataclass(frozen=True)
 class EpisodeSettings:
-    """Closed-loop settings shared by all episodes of a run."""
+    """Closed-loop settings shared by all episodes of a run.
+
+    ``repair_phantom_returns`` re-casts lidar returns that lie on no obstacle (an IR-SIM 2.12.0
+    ray-casting bug with repeated polygon vertices, see ``_observe``); the number of repaired
+    beams is reported per episode as ``phantom_returns``.
+    """
 
     max_steps: int = 1000
     arrive_threshold: float = 0.1
@@ -478,6 +536,7 @@ class EpisodeSettings:
     gif_dir: str | None = None
     record_trajectory: bool = False
     log_level: str = "ERROR"
+    repair_phantom_returns: bool = True
 
 
 def _ms_stats(ms: Sequence[float]) -> tuple[float | None, float | None]:
@@ -551,6 +610,7 @@ def _run_loop(env, controller, seed, route, settings, on_step) -> dict[str, Any]
     success = False
     steps = 0
     stopped_steps = 0
+    phantom_returns = 0
     ctrl_arrived = False
     vel_sq, vel_sq_moving, vel_n, vel_n_moving = 0.0, 0.0, 0, 0
     id_counter = _IdSwitchCounter()
@@ -564,7 +624,8 @@ def _run_loop(env, controller, seed, route, settings, on_step) -> dict[str, Any]
             break  # the world's collision mode froze the robot
         if np.linalg.norm(pose[:2] - end_xy) < settings.arrive_threshold:
             break
-        _, pts, vel = _observe(env)
+        _, pts, vel, n_rep = _observe(env, settings.repair_phantom_returns)
+        phantom_returns += n_rep
         obs = Observation(pose, pts, vel if use_gt else None, t, dt)
         t0 = time.perf_counter()
         res = controller.act(obs)
@@ -628,6 +689,7 @@ def _run_loop(env, controller, seed, route, settings, on_step) -> dict[str, Any]
         "final_distance_m": round(final_dist, 4),
         "controller_arrived": ctrl_arrived,
         "stopped_steps": int(stopped_steps),
+        "phantom_returns": int(phantom_returns),
         "step_ms_median": med,
         "step_ms_p95": p95,
         "step_ms_first": step_ms[0] if step_ms else None,
@@ -672,6 +734,7 @@ def summarize(episodes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         "step_ms_p95": p95,
         "velocity_rmse_mps_mean": float(np.mean(rmse)) if rmse else None,
         "id_switches_total": int(sum(ids)) if ids else None,
+        "phantom_returns_total": int(sum(e.get("phantom_returns", 0) for e in episodes)),
     }
 
 
