@@ -212,8 +212,9 @@ def bench_perception(
 
     ``kind="scan"``: a 100-beam 180-degree 2-D scan of moving circles; ``kind="cloud"``: a
     ``num_points`` (default 20,000) 3-D cloud (walls, a floor, moving boxes). Call with the
-    single-thread XLA flags set before jax is imported. Returns ``{"median", "p95"}`` (the first,
-    compiling call excluded).
+    single-thread XLA flags set before jax is imported. Returns wall-clock ``{"median", "p95"}``
+    and the process CPU time ``{"cpu_median", "cpu_p95"}`` (robust to other processes sharing the
+    cores), the first, compiling call excluded.
     """
     rng = np.random.default_rng(seed)
     qcfg = qcfg or PredictionConfig()
@@ -256,15 +257,17 @@ def bench_perception(
     pose = jnp.zeros((3,), jnp.float32)
     out = _perceive_predict_jit(pcfg, qcfg, mcfg, state, key, *inputs[0], pose)
     jax.block_until_ready(out)
-    ts = []
+    ts, cpu = [], []
     for t in range(frames):
         p, m = inputs[t % len(inputs)]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         state, key, mf, _, _ = _perceive_predict_jit(pcfg, qcfg, mcfg, state, key, p, m, pose)
         jax.block_until_ready(mf)
         ts.append((time.perf_counter() - t0) * 1e3)
-    a = np.asarray(ts)
-    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95))}
+        cpu.append((time.process_time() - c0) * 1e3)
+    a, c = np.asarray(ts), np.asarray(cpu)
+    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)),
+            "cpu_median": float(np.median(c)), "cpu_p95": float(np.percentile(c, 95))}
 
 
 # ----------------------------------------------------------------------------- controller

@@ -41,6 +41,14 @@ Pipeline of :func:`perceive` (one frame)
    (repeatedly the closest pair within ``gate``), birth of a track for each unmatched cluster (in
    a free slot), deletion after more than ``max_misses`` consecutive misses. Exponential smoothing
    of the filtered velocity, ``v_hat_k = alpha v_hat_{k-1} + (1 - alpha) v_k``.
+8b. *Registration velocity* (``icp_iterations > 0``): for a matched track, translation-only
+   trimmed point-to-line ICP of its current points onto its points of the previous frame
+   (nearest neighbour within ``icp_trim``; line normals ``n`` from each previous point's nearest
+   same-track neighbour; ``t <- t + (sum n n^T + icp_prior I)^-1 sum n n^T r``, started from the
+   predicted ``v dt``; point-to-line, since the beams hit different surface points every frame)
+   gives ``z_v = t / dt``, fused as a second update with ``H_v = [0, I]``,
+   ``R_v = icp_velocity_noise^2 I``. Unlike the centroid, it does not slide when the visible part
+   of an object changes with the viewpoint.
 9. *Point velocities*: each point inherits its cluster's track ``v_hat`` when the track is
    confirmed (``hits >= min_hits``), the cluster is not *static* (extent ``<= static_extent``:
    walls and large structure, whose partially observed centroid slides with the viewpoint, come
@@ -84,6 +92,8 @@ __all__ = [
     "kalman_matrices",
     "kalman_predict",
     "kalman_update",
+    "kalman_update_velocity",
+    "icp_velocity",
     "associate",
     "update_tracks",
 ]
@@ -120,6 +130,13 @@ class PerceptionConfig:
       max_speed: reported speeds are clipped to this, m/s.
       fov_half_angle, fov_range: sensor field of view used to prune the history.
       prune_history_in_fov: drop history points the current scan can see.
+      icp_iterations: ``> 0`` adds a point-registration velocity measurement (step 8b; needs
+        ``history_len >= 1``); 0 = centroid only.
+      icp_trim: registration pairs farther apart than this are ignored, m.
+      icp_min_points: fewest registered points for a velocity measurement.
+      icp_velocity_noise: standard deviation of that measurement, m/s.
+      icp_prior: weight (in points) pulling the registration toward the predicted motion,
+        which fixes the unobservable direction along straight edges.
     """
 
     max_points: int = 128
@@ -141,16 +158,21 @@ class PerceptionConfig:
     gate: float = 1.0
     max_misses: int = 3
     min_hits: int = 3
-    process_noise: float = 0.5
-    measurement_noise: float = 0.05
+    process_noise: float = 1.0
+    measurement_noise: float = 0.2
     initial_velocity_std: float = 2.0
     alpha: float = 0.7
-    static_extent: float = 3.5
+    static_extent: float = 5.0
     static_speed: float = 0.1
     max_speed: float = 5.0
     fov_half_angle: float = math.pi / 2
     fov_range: float = 10.0
     prune_history_in_fov: bool = True
+    icp_iterations: int = 3
+    icp_trim: float = 0.3
+    icp_min_points: int = 3
+    icp_velocity_noise: float = 0.3
+    icp_prior: float = 1.0
 
     def __post_init__(self):
         for name in ("max_points", "max_clusters", "max_tracks", "min_pts"):
@@ -201,6 +223,7 @@ class PerceptionState(NamedTuple):
     history_points: jax.Array  # (H, M, 2) world frame, index 0 = previous frame
     history_velocities: jax.Array  # (H, M, 2)
     history_mask: jax.Array  # (H, M) bool
+    prev_track_id: jax.Array  # (M,) int32 track id of each point of the previous frame (-1 none)
     frame: jax.Array  # () int32 frames processed
 
 
@@ -485,6 +508,74 @@ def kalman_update(x, P, z, R):
     return x, 0.5 * (P + P.T)
 
 
+def kalman_update_velocity(x, P, zv, Rv):
+    """Update with a velocity measurement ``zv (2,)`` (``H_v = [0, I]``)."""
+    S = P[2:, 2:] + Rv
+    det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
+    S_inv = jnp.stack([jnp.stack([S[1, 1], -S[0, 1]]), jnp.stack([-S[1, 0], S[0, 0]])]) / det
+    G = P[:, 2:] @ S_inv
+    x = x + G @ (zv - x[2:])
+    P = P - G @ P[2:, :]
+    return x, 0.5 * (P + P.T)
+
+
+def icp_velocity(cfg: PerceptionConfig, points, mask, labels, match, track_id, v_pred,
+                 prev_points, prev_mask, prev_track_id):
+    """Registration velocity of each matched track (module docstring, step 8b).
+
+    Args:
+      points: ``(M, 2)`` current points (world), mask, DBSCAN labels ``(M,)``.
+      match: ``(K,)`` cluster of each track (-1 unmatched); track_id ``(K,)``; v_pred ``(K, 2)``.
+      prev_points, prev_mask, prev_track_id: the previous frame's points and their track ids.
+
+    Returns:
+      ``(velocity (K, 2), ok (K,) bool)``.
+    """
+    dt = cfg.dt
+    own = (labels[:, None] == match[None, :]) & (match[None, :] >= 0) & mask[:, None]  # (M, K)
+    has = jnp.any(own, axis=1)
+    slot = jnp.argmax(own, axis=1)
+    cur_id = jnp.where(has, track_id[slot], -1)
+    same = (cur_id[:, None] == prev_track_id[None, :]) & (cur_id[:, None] >= 0) & prev_mask[None, :]
+    # normals of the previous scan: perpendicular to the nearest same-track neighbour
+    Mp = prev_points.shape[0]
+    pp = prev_points[:, None, :] - prev_points[None, :, :]
+    pd2 = jnp.sum(pp * pp, axis=-1)
+    psame = (prev_track_id[:, None] == prev_track_id[None, :]) & prev_mask[None, :] & ~jnp.eye(Mp, dtype=bool)
+    nb = jnp.argmin(jnp.where(psame, pd2, jnp.inf), axis=1)
+    tang = prev_points[nb] - prev_points
+    tang = tang / jnp.maximum(jnp.sqrt(jnp.sum(tang * tang, axis=-1)), 1e-6)[:, None]
+    normal = jnp.stack([-tang[:, 1], tang[:, 0]], axis=-1)  # (M', 2)
+    diff0 = points[:, None, :] - prev_points[None, :, :]  # (M, M', 2)
+    trim2 = cfg.icp_trim * cfg.icp_trim
+    ownf = own.astype(jnp.float32)
+    lam = jnp.float32(cfg.icp_prior)
+
+    def body(_, carry):
+        t, _ = carry
+        ti = t[slot]  # (M, 2)
+        r_all = diff0 - ti[:, None, :]
+        d2 = jnp.where(same, jnp.sum(r_all * r_all, axis=-1), jnp.inf)
+        j = jnp.argmin(d2, axis=1)
+        ok = jnp.min(d2, axis=1) <= trim2
+        r = jnp.take_along_axis(r_all, j[:, None, None], axis=1)[:, 0, :]  # residual at t
+        n = normal[j]
+        w = ownf * ok.astype(jnp.float32)[:, None]  # (M, K)
+        cnt = jnp.sum(w, axis=0)
+        # point-to-line step: (sum n n^T + lam I) dt = sum n n^T r   (lam: pull toward t)
+        nn = n[:, :, None] * n[:, None, :]  # (M, 2, 2)
+        A = jnp.einsum("mk,mij->kij", w, nn) + lam * jnp.eye(2, dtype=jnp.float32)[None]
+        b = jnp.einsum("mk,mij,mj->ki", w, nn, r)
+        det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
+        step = jnp.stack([A[:, 1, 1] * b[:, 0] - A[:, 0, 1] * b[:, 1],
+                          -A[:, 1, 0] * b[:, 0] + A[:, 0, 0] * b[:, 1]], axis=-1) / det[:, None]
+        return t + step, cnt
+
+    t0 = v_pred * dt
+    t, cnt = lax.fori_loop(0, cfg.icp_iterations, body, (t0, jnp.zeros(match.shape, jnp.float32)))
+    return t / dt, (match >= 0) & (cnt >= cfg.icp_min_points)
+
+
 def associate(track_pos, track_alive, centres, centre_valid, gate: float):
     """Greedy global nearest neighbour: repeatedly match the closest (track, cluster) pair within ``gate``.
 
@@ -525,11 +616,14 @@ def _init_tracks(K: int) -> Tracks:
     )
 
 
-def update_tracks(cfg: PerceptionConfig, tracks: Tracks, next_id, centres, centre_valid, centre_static):
+def update_tracks(cfg: PerceptionConfig, tracks: Tracks, next_id, centres, centre_valid, centre_static,
+                  velocity_fn=None):
     """Predict, associate, update, smooth, delete and give birth (module docstring, step 8).
 
     Args:
       centres: ``(C, 2)`` cluster centres, world frame; ``centre_valid``, ``centre_static: (C,)``.
+      velocity_fn: optional ``(match (K,), v_pred (K, 2)) -> (velocity (K, 2), ok (K,))``, a
+        velocity measurement fused after the position update (step 8b).
 
     Returns:
       ``(tracks, next_id, cluster_track (C,) int32 slot or -1, n_births, n_births_dropped)``.
@@ -541,6 +635,12 @@ def update_tracks(cfg: PerceptionConfig, tracks: Tracks, next_id, centres, centr
     matched = match >= 0
     z = centres[jnp.maximum(match, 0)]
     xu, Pu = jax.vmap(kalman_update, in_axes=(0, 0, 0, None))(xp, Pp, z, R)
+    if velocity_fn is not None:
+        zv, v_ok = velocity_fn(match, xp[:, 2:])
+        Rv = jnp.float32(cfg.icp_velocity_noise**2) * jnp.eye(2, dtype=jnp.float32)
+        xv, Pv = jax.vmap(kalman_update_velocity, in_axes=(0, 0, 0, None))(xu, Pu, zv, Rv)
+        xu = jnp.where(v_ok[:, None], xv, xu)
+        Pu = jnp.where(v_ok[:, None, None], Pv, Pu)
     x = jnp.where(matched[:, None], xu, xp)
     P = jnp.where(matched[:, None, None], Pu, Pp)
     a = cfg.alpha
@@ -609,6 +709,7 @@ def init_state(cfg: PerceptionConfig) -> PerceptionState:
         history_points=jnp.zeros((H, M, 2), jnp.float32),
         history_velocities=jnp.zeros((H, M, 2), jnp.float32),
         history_mask=jnp.zeros((H, M), bool),
+        prev_track_id=jnp.full((M,), -1, jnp.int32),
         frame=jnp.int32(0),
     )
 
@@ -647,8 +748,13 @@ def perceive(cfg: PerceptionConfig, state: PerceptionState, cloud, cloud_mask, p
     centres, _, extent, cvalid = cluster_stats(pts, labels, cfg.max_clusters)
     world = pts + pose[None, :2]
     centres_w = centres + pose[None, :2]
+    velocity_fn = None
+    if cfg.icp_iterations > 0 and cfg.history_len > 0:
+        def velocity_fn(match, v_pred):
+            return icp_velocity(cfg, world, msk, labels, match, state.tracks.track_id, v_pred,
+                                state.history_points[0], state.history_mask[0], state.prev_track_id)
     tracks, next_id, cluster_track, n_births, n_births_dropped = update_tracks(
-        cfg, state.tracks, state.next_id, centres_w, cvalid, extent > cfg.static_extent
+        cfg, state.tracks, state.next_id, centres_w, cvalid, extent > cfg.static_extent, velocity_fn
     )
     v_track = _reported_velocity(cfg, tracks)
     C = cfg.max_clusters
@@ -688,6 +794,7 @@ def perceive(cfg: PerceptionConfig, state: PerceptionState, cloud, cloud_mask, p
         history_points=new_hp,
         history_velocities=new_hv,
         history_mask=new_hm,
+        prev_track_id=point_id.astype(jnp.int32),
         frame=state.frame + 1,
     )
     counters = PerceptionCounters(

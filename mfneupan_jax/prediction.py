@@ -45,6 +45,7 @@ __all__ = [
     "sample_gmm",
     "lateral_deviations",
     "fit_gmm",
+    "fit_gmm_from_trajectories",
 ]
 
 GMM_PRESETS = {
@@ -200,3 +201,16 @@ def fit_gmm(deviations, n_components: int = 3, seed: int = 0) -> dict:
         "variances": [float(gm.covariances_[k, 0, 0]) for k in order],
         "weights": [float(gm.weights_[k]) for k in order],
     }
+
+
+def fit_gmm_from_trajectories(trajectories, dt: float, horizon: int = 5, n_components: int = 3,
+                              min_speed: float = 0.3, seed: int = 0) -> dict:
+    """:func:`lateral_deviations` of every ``(T_i, 2)`` trajectory, pooled, then :func:`fit_gmm`.
+
+    Returns the preset dict plus ``num_deviations``.
+    """
+    devs = [lateral_deviations(t, dt, horizon, min_speed) for t in trajectories]
+    o = np.concatenate(devs) if devs else np.zeros((0,))
+    fit = fit_gmm(o, n_components=n_components, seed=seed)
+    fit["num_deviations"] = int(o.size)
+    return fit

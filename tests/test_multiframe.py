@@ -116,7 +116,7 @@ def test_config_validation():
 
 def test_bench_perception_runs():
     r = MF.bench_perception(kind="scan", frames=5)
-    assert set(r) == {"median", "p95"} and r["median"] > 0
+    assert {"median", "p95"} <= set(r) and r["median"] > 0
 
 
 @pytest.mark.slow

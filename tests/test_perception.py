@@ -313,3 +313,41 @@ def test_scan_to_points():
     pts, m = P.scan_to_points(ranges, angles, range_max=10.0)
     np.testing.assert_array_equal(m, [True, False, False, True])
     np.testing.assert_allclose(pts[m], [[1.0, 0.0], [0.0, 2.0]], atol=1e-6)
+
+
+def _scan_circle(pose, centre, radius, n=100):
+    ang = np.linspace(-np.pi / 2, np.pi / 2, n)
+    d = np.stack([np.cos(pose[2] + ang), np.sin(pose[2] + ang)], 1)
+    rel = np.asarray(centre) - pose[:2]
+    proj = d @ rel
+    disc = proj**2 - (rel @ rel - radius**2)
+    r = np.where((disc > 0) & (proj > 0), proj - np.sqrt(np.maximum(disc, 0)), np.inf)
+    hit = np.isfinite(r) & (r < 10)
+    world = pose[:2] + r[hit, None] * d[hit]
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    w = world - pose[:2]
+    return np.stack([c * w[:, 0] + s * w[:, 1], -s * w[:, 0] + c * w[:, 1]], 1)  # robot frame
+
+
+@pytest.mark.parametrize("obstacle_velocity", [(0.0, 0.0), (0.0, -0.8)])
+def test_registration_velocity_is_robust_to_the_viewpoint(obstacle_velocity):
+    """The robot drives past a 1 m circle at 3 m/s: the visible arc slides around the circle, so
+    its centroid moves although the circle does not (or moves differently)."""
+    v_obs = np.asarray(obstacle_velocity)
+    errs = {}
+    for icp in (0, 3):
+        cfg = P.PerceptionConfig(icp_iterations=icp, static_speed=0.0)
+        state = P.init_state(cfg)
+        e = []
+        for k in range(30):
+            pose = np.array([0.3 * k, 0.0, 0.0])
+            centre = np.array([9.0, 3.0]) + k * cfg.dt * v_obs
+            cloud, m = _pad(_scan_circle(pose, centre, 1.0))
+            state, out = _perceive(cfg, state, cloud, m, jnp.asarray(pose, jnp.float32))
+            if k >= 10:
+                v = np.asarray(out.velocities)[np.asarray(out.mask)]
+                e.append(np.linalg.norm(v.mean(0) - v_obs))
+        errs[icp] = float(np.mean(e))
+    print(errs)
+    assert errs[3] < 0.25
+    assert errs[3] < 0.6 * errs[0]

@@ -19,13 +19,17 @@ min_pts: 3
 gate: 1.0                 # association gate (m)
 max_misses: 3
 min_hits: 3
-process_noise: 0.5        # Kalman white-acceleration std (m/s^2)
-measurement_noise: 0.05   # Kalman centre measurement std (m)
+process_noise: 1.0        # Kalman white-acceleration std (m/s^2)
+measurement_noise: 0.2    # Kalman centre measurement std (m): centroids of partial views slide
 initial_velocity_std: 2.0
 alpha: 0.7                # exponential velocity smoothing (the paper's)
-static_extent: 3.5        # clusters larger than this (bounding-box diagonal, m) are static
+static_extent: 5.0        # clusters larger than this (bounding-box diagonal, m) are static
 static_speed: 0.1
 max_speed: 5.0
 fov_half_angle: 1.5707963  # 180-degree lidar
 fov_range: 10.0
 prune_history_in_fov: true
+icp_iterations: 3         # registration velocity measurement (0 = centroid only)
+icp_trim: 0.3
+icp_min_points: 3
+icp_velocity_noise: 0.3
