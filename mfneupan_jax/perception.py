@@ -40,7 +40,8 @@ Pipeline of :func:`perceive` (one frame)
    Greedy global nearest-neighbour association of predicted track positions to cluster centres
    (repeatedly the closest pair within ``gate``), birth of a track for each unmatched cluster (in
    a free slot), deletion after more than ``max_misses`` consecutive misses. Exponential smoothing
-   of the filtered velocity, ``v_hat_k = alpha v_hat_{k-1} + (1 - alpha) v_k``.
+   of the filtered velocity, ``v_hat_k = alpha v_hat_{k-1} + (1 - alpha) v_k``, initialized with
+   the first filtered velocity (a track's second frame; zero at birth).
 8b. *Registration velocity* (``icp_iterations > 0``): for a matched track, translation-only
    trimmed point-to-line ICP of its current points onto its points of the previous frame
    (nearest neighbour within ``icp_trim``; line normals ``n`` from each previous point's nearest
@@ -539,14 +540,17 @@ def icp_velocity(cfg: PerceptionConfig, points, mask, labels, match, track_id, v
     same = (cur_id[:, None] == prev_track_id[None, :]) & (cur_id[:, None] >= 0) & prev_mask[None, :]
     # normals of the previous scan: perpendicular to the nearest same-track neighbour
     Mp = prev_points.shape[0]
-    pp = prev_points[:, None, :] - prev_points[None, :, :]
-    pd2 = jnp.sum(pp * pp, axis=-1)
+    q2 = jnp.sum(prev_points * prev_points, axis=-1)
+    pd2 = q2[:, None] + q2[None, :] - 2.0 * (prev_points @ prev_points.T)
     psame = (prev_track_id[:, None] == prev_track_id[None, :]) & prev_mask[None, :] & ~jnp.eye(Mp, dtype=bool)
     nb = jnp.argmin(jnp.where(psame, pd2, jnp.inf), axis=1)
     tang = prev_points[nb] - prev_points
     tang = tang / jnp.maximum(jnp.sqrt(jnp.sum(tang * tang, axis=-1)), 1e-6)[:, None]
     normal = jnp.stack([-tang[:, 1], tang[:, 0]], axis=-1)  # (M', 2)
-    diff0 = points[:, None, :] - prev_points[None, :, :]  # (M, M', 2)
+    # |p_i - q_j - t_i|^2 = |p_i - q_j|^2 - 2 (p_i - q_j).t_i + |t_i|^2, without (M, M', 2) arrays
+    p2 = jnp.sum(points * points, axis=-1)
+    D0 = p2[:, None] + q2[None, :] - 2.0 * (points @ prev_points.T)
+    D0 = jnp.where(same, D0, jnp.inf)
     trim2 = cfg.icp_trim * cfg.icp_trim
     ownf = own.astype(jnp.float32)
     lam = jnp.float32(cfg.icp_prior)
@@ -554,18 +558,19 @@ def icp_velocity(cfg: PerceptionConfig, points, mask, labels, match, track_id, v
     def body(_, carry):
         t, _ = carry
         ti = t[slot]  # (M, 2)
-        r_all = diff0 - ti[:, None, :]
-        d2 = jnp.where(same, jnp.sum(r_all * r_all, axis=-1), jnp.inf)
+        cross = jnp.sum(points * ti, axis=-1)[:, None] - ti @ prev_points.T  # (p_i - q_j) . t_i
+        d2 = D0 - 2.0 * cross + jnp.sum(ti * ti, axis=-1)[:, None]
         j = jnp.argmin(d2, axis=1)
-        ok = jnp.min(d2, axis=1) <= trim2
-        r = jnp.take_along_axis(r_all, j[:, None, None], axis=1)[:, 0, :]  # residual at t
-        n = normal[j]
+        ok = jnp.take_along_axis(d2, j[:, None], axis=1)[:, 0] <= trim2
+        r = points - prev_points[j] - ti  # residual at t
+        n = normal[j]  # (M, 2)
+        nr = jnp.sum(n * r, axis=-1)
         w = ownf * ok.astype(jnp.float32)[:, None]  # (M, K)
         cnt = jnp.sum(w, axis=0)
         # point-to-line step: (sum n n^T + lam I) dt = sum n n^T r   (lam: pull toward t)
-        nn = n[:, :, None] * n[:, None, :]  # (M, 2, 2)
-        A = jnp.einsum("mk,mij->kij", w, nn) + lam * jnp.eye(2, dtype=jnp.float32)[None]
-        b = jnp.einsum("mk,mij,mj->ki", w, nn, r)
+        nn = (n[:, :, None] * n[:, None, :]).reshape(-1, 4)
+        A = (w.T @ nn).reshape(-1, 2, 2) + lam * jnp.eye(2, dtype=jnp.float32)[None]
+        b = w.T @ (n * nr[:, None])  # (K, 2)
         det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
         step = jnp.stack([A[:, 1, 1] * b[:, 0] - A[:, 0, 1] * b[:, 1],
                           -A[:, 1, 0] * b[:, 0] + A[:, 0, 0] * b[:, 1]], axis=-1) / det[:, None]
@@ -644,7 +649,11 @@ def update_tracks(cfg: PerceptionConfig, tracks: Tracks, next_id, centres, centr
     x = jnp.where(matched[:, None], xu, xp)
     P = jnp.where(matched[:, None, None], Pu, Pp)
     a = cfg.alpha
-    v_hat = jnp.where(matched[:, None], a * tracks.v_hat + (1.0 - a) * x[:, 2:], tracks.v_hat)
+    # v_hat_k = a v_hat_{k-1} + (1 - a) v_k, started at the first filtered velocity (the second
+    # frame of a track) instead of at zero, so a new track is not biased slow for ~5 frames
+    first = tracks.hits <= 1
+    smoothed = jnp.where(first[:, None], x[:, 2:], a * tracks.v_hat + (1.0 - a) * x[:, 2:])
+    v_hat = jnp.where(matched[:, None], smoothed, tracks.v_hat)
     misses = jnp.where(matched, 0, tracks.misses + 1)
     hits = jnp.where(matched, tracks.hits + 1, tracks.hits)
     static = jnp.where(matched, centre_static[jnp.maximum(match, 0)], tracks.static)
