@@ -156,6 +156,7 @@ class NRMPProblem(NamedTuple):
     mu_h: jax.Array  # (T, K)
     weights: jax.Array  # (T, K)
     mask: jax.Array  # (T, K) bool
+    lam_th: jax.Array | None = None  # (T, K) d(estimate)/d(th) at s_bar_t; None = 0
 
 
 class NRMPStats(NamedTuple):
@@ -286,9 +287,15 @@ def _build_qp(cfg: NRMPConfig, weights: NRMPWeights, problem: NRMPProblem) -> _Q
     pts, lam, mu_h, w, m = _masked_obstacles(problem)
     Sp = Su[:, :2, :]  # (T, 2, 2T)
     A_hu = jnp.einsum("tki,tin->tkn", lam, Sp)  # (T, K, 2T)
+    if problem.lam_th is not None:  # heading sensitivity of the clearance estimate
+        g = jnp.where(m, problem.lam_th, 0.0)
+        A_hu = A_hu + g[..., None] * Su[:, 2, None, :]
     A_hd = -m.astype(dtype)[..., None] * jnp.eye(T, dtype=dtype)[:, None, :]  # (T, K, T)
     A_h = jnp.concatenate([A_hu, A_hd], axis=-1).reshape(T * K, 3 * T)
-    b_h = (jnp.sum(lam * (S0[:, None, :2] - pts), axis=-1) - mu_h).reshape(-1)
+    b_h = jnp.sum(lam * (S0[:, None, :2] - pts), axis=-1) - mu_h
+    if problem.lam_th is not None:
+        b_h = b_h + g * (S0[:, None, 2] - problem.s_bar[1:, None, 2])
+    b_h = b_h.reshape(-1)
     c_h = (f(weights.rho_1) * w).reshape(-1)
 
     zeros_box = jnp.zeros((5 * T,), dtype)
@@ -557,5 +564,8 @@ def objective(cfg: NRMPConfig, weights: NRMPWeights, problem: NRMPProblem, s, u,
     dist = -f(weights.eta) * jnp.sum(d)
     pts, lam, mu_h, w, _ = _masked_obstacles(problem)
     gap = jnp.sum(lam * (s[1:, None, :2] - pts), axis=-1) - mu_h - d[:, None]
+    if problem.lam_th is not None:
+        g = jnp.where(problem.mask, problem.lam_th, 0.0)
+        gap = gap + g * (s[1:, None, 2] - problem.s_bar[1:, None, 2])
     hinge = 0.5 * f(weights.rho_1) * jnp.sum(w * jnp.minimum(gap, 0.0) ** 2)
     return track + speed + prox + dist + hinge

@@ -73,6 +73,9 @@ def cvxpy_solve(cfg, w, pb):
             - np.asarray(pb.mu_h, float)[ts, idx]
             - d[ts]
         )
+        if pb.lam_th is not None:  # first-order heading term of the clearance estimate
+            g = np.asarray(pb.lam_th, float)[ts, idx]
+            gap = gap + cp.multiply(g, s[ts + 1, 2] - s_bar[ts + 1, 2])
         wts = np.asarray(pb.weights, float)[ts, idx]
         obj += float(w.rho_1) / 2 * cp.sum(cp.multiply(wts, cp.square(cp.neg(gap))))
     prob = cp.Problem(cp.Minimize(obj), cons)
@@ -86,8 +89,12 @@ def cvxpy_solve(cfg, w, pb):
 # ----------------------------------------------------------------------------------------------
 
 
-def make_instance(rng, cfg, family):
-    """A random feasible instance; each family is built so that some constraint/penalty binds."""
+def make_instance(rng, cfg, family, heading=False):
+    """A random feasible instance; each family is built so that some constraint/penalty binds.
+
+    ``heading``: also a random heading sensitivity ``lam_th`` (DUNE-like magnitude, up to about
+    the robot's half-diagonal) on the obstacle rows.
+    """
     T, K, dt = cfg.horizon, cfg.max_points, cfg.dt
     umin, umax, amax = map(np.array, (cfg.u_min, cfg.u_max, cfg.a_max))
     s0 = np.array([rng.uniform(-5, 5), rng.uniform(-5, 5), rng.uniform(-np.pi, np.pi)])
@@ -135,16 +142,18 @@ def make_instance(rng, cfg, family):
     lam = -lam_norm[..., None] * direction  # DUNE-like: points from the obstacle to the robot
     mu_h = lam_norm * rng.uniform(0.6, 1.0, (T, K))
     weights = rng.uniform(0.5, 1.5, (T, K))
+    lam_th = rng.uniform(-1.3, 1.3, (T, K)) if heading else None
     return nrmp.NRMPProblem(
         s0=s0, s_bar=s_bar, u_bar=u_bar, s_ref=s_ref, v_ref=v_ref, u_prev=u_prev,
-        points=points, lam=lam, mu_h=mu_h, weights=weights, mask=mask,
+        points=points, lam=lam, mu_h=mu_h, weights=weights, mask=mask, lam_th=lam_th,
     )
 
 
 def to_jax(pb, dtype=jnp.float32):
     return pb._replace(
-        **{f: jnp.asarray(getattr(pb, f), dtype) for f in pb._fields if f != "mask"},
+        **{f: jnp.asarray(getattr(pb, f), dtype) for f in pb._fields if f not in ("mask", "lam_th")},
         mask=jnp.asarray(pb.mask, bool),
+        lam_th=None if pb.lam_th is None else jnp.asarray(pb.lam_th, dtype),
     )
 
 
@@ -159,6 +168,8 @@ def binding(cfg, w, pb, u, d, s, tol=1e-5):
     mask = np.asarray(pb.mask)
     gap = np.sum(np.asarray(pb.lam) * (s[1:, None, :2] - np.asarray(pb.points)), -1)
     gap = gap - np.asarray(pb.mu_h) - d[:, None]
+    if pb.lam_th is not None:
+        gap = gap + np.asarray(pb.lam_th) * (s[1:, None, 2] - np.asarray(pb.s_bar)[1:, None, 2])
     return {
         "speed": bool(np.any(u[:, 0] >= cfg.u_max[0] - tol)),
         "reverse": bool(np.any(u[:, 0] <= cfg.u_min[0] + tol)),
@@ -177,6 +188,16 @@ def reference_set():
 
 
 @pytest.fixture(scope="module")
+def heading_set():
+    """Instances with a nonzero heading sensitivity ``lam_th`` on the obstacle rows."""
+    rng = np.random.default_rng(54321)
+    fams = [("obstacles", "mixed", "accel")[i % 3] for i in range(15)]
+    pbs = [make_instance(rng, CFG, f, heading=True) for f in fams]
+    refs = [cvxpy_solve(CFG, WEIGHTS, p) for p in pbs]
+    return fams, pbs, refs
+
+
+@pytest.fixture(scope="module")
 def jsolve():
     return jax.jit(nrmp.solve, static_argnums=0)
 
@@ -186,9 +207,10 @@ def jsolve():
 # ----------------------------------------------------------------------------------------------
 
 
-def test_objective_function_matches_cvxpy_value(reference_set):
-    _, pbs, refs = reference_set
-    for pb, (val, s, u, d) in zip(pbs[:6], refs[:6]):
+def test_objective_function_matches_cvxpy_value(reference_set, heading_set):
+    pairs = list(zip(reference_set[1][:6], reference_set[2][:6]))
+    pairs += list(zip(heading_set[1][:4], heading_set[2][:4]))
+    for pb, (val, s, u, d) in pairs:
         with jax.enable_x64(True):
             ours = nrmp.objective(CFG, WEIGHTS, to_jax(pb, jnp.float64), jnp.asarray(s), jnp.asarray(u), jnp.asarray(d))
         np.testing.assert_allclose(float(ours), val, rtol=1e-6, atol=1e-6)
@@ -205,8 +227,19 @@ def test_instances_bind_what_they_claim(reference_set):
     assert all(any(binding(CFG, WEIGHTS, p, r[2], r[3], r[1])[k] for p, r in zip(pbs, refs)) for k in FAMILIES[:4])
 
 
-def test_matches_cvxpy_at_default_iterations(reference_set):
-    fams, pbs, refs = reference_set
+def test_heading_term_binds(heading_set):
+    """The heading instances are not trivially the plain ones: lam_th changes the optimum."""
+    _, pbs, refs = heading_set
+    moved = [
+        np.max(np.abs(u - cvxpy_solve(CFG, WEIGHTS, pb._replace(lam_th=None))[2])) > 1e-2
+        for pb, (_, _, u, _) in zip(pbs[:5], refs[:5])
+    ]
+    assert sum(moved) >= 3, moved
+
+
+@pytest.mark.parametrize("which", ["plain", "heading"])
+def test_matches_cvxpy_at_default_iterations(reference_set, heading_set, which):
+    fams, pbs, refs = reference_set if which == "plain" else heading_set
     sol = jax.jit(jax.vmap(lambda p: nrmp.solve(CFG, WEIGHTS, p)))(stack(pbs))
     obj_err, u_err, viol = [], [], []
     for i, (val, s, u, d) in enumerate(refs):

@@ -116,9 +116,6 @@ def test_obstacle_on_route_is_avoided(dune):
     assert np.hypot(pose[0] - 14.0, pose[1]) <= CFG.arrive_threshold
 
 
-@pytest.mark.skipif(
-    "lam_th" not in pl.nrmp_lib.NRMPProblem._fields, reason="NRMP without heading sensitivity"
-)
 def test_centred_obstacle_no_local_minimum(dune):
     """With the heading sensitivity in the obstacle rows, a centred obstacle is passed too."""
     ang = np.linspace(0, 2 * np.pi, 40, endpoint=False)
