@@ -21,7 +21,8 @@ candidates nearest the robot:
 * ``source``: 0 current, 1 history, 2 virtual.
 
 The planner receives zero point velocities (the motion is in the virtual points) unless
-``planner_velocities`` is set. :func:`perceive_predict` is the pure perception + prediction +
+``planner_velocities`` is set; then current and history points carry their estimated velocity
+(the planner moves them by ``t dt v`` at step ``t``), virtual points zero. :func:`perceive_predict` is the pure perception + prediction +
 assembly step; :class:`MfNeuPAN` runs it and the planner step in one jitted call from raw points
 only -- the simulator's true velocities never enter it.
 """
@@ -73,8 +74,9 @@ class MultiFrameConfig:
       horizon: planner horizon ``T`` (``time_indexed`` drops virtual steps beyond it).
       weight_beta: ``beta`` of ``w = 1 + beta ||v||``.
       weight_decay: per-step factor of virtual point weights.
-      planner_velocities: also hand the estimated velocities to the planner (it then moves
-        every point by ``t dt v`` at horizon step ``t``); off by default.
+      planner_velocities: also hand the estimated velocities of current and history points to
+        the planner (it then moves them by ``t dt v`` at horizon step ``t``: a time-indexed
+        constant-velocity prediction of the points themselves); virtual points get zero.
       max_input_points: static padded raw input size of :class:`MfNeuPAN` (more are subsampled).
     """
 
@@ -277,7 +279,8 @@ def _mf_planner_step(pparams, plcfg, pcfg, qcfg, mcfg, pstate, plstate, key, clo
     from mfneupan_jax import planner as planner_lib  # noqa: PLC0415
 
     pstate, key, mf, per, pred = perceive_predict(pcfg, qcfg, mcfg, pstate, key, cloud, cmask, pose)
-    vel = mf.velocities if mcfg.planner_velocities else None
+    # virtual points already sit at future positions: the planner does not move them again
+    vel = jnp.where((mf.source == 2)[:, None], 0.0, mf.velocities) if mcfg.planner_velocities else None
     out = planner_lib.step(pparams, plcfg, plstate, pose, mf.points, mf.mask, vel, mf.weights,
                            mf.step_index)
     return out, pstate, key, mf, per
