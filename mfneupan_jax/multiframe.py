@@ -76,7 +76,8 @@ class MultiFrameConfig:
       weight_decay: per-step factor of virtual point weights.
       planner_velocities: also hand the estimated velocities of current and history points to
         the planner (it then moves them by ``t dt v`` at horizon step ``t``: a time-indexed
-        constant-velocity prediction of the points themselves); virtual points get zero.
+        constant-velocity prediction of the points themselves); virtual points get zero. On by
+        default: it measured best in IR-SIM (see ``configs/planner/mfneupan.yaml``).
       max_input_points: static padded raw input size of :class:`MfNeuPAN` (more are subsampled).
     """
 
@@ -87,7 +88,7 @@ class MultiFrameConfig:
     horizon: int = 10
     weight_beta: float = 0.5
     weight_decay: float = 1.0
-    planner_velocities: bool = False
+    planner_velocities: bool = True
     max_input_points: int = 256
 
     def __post_init__(self):

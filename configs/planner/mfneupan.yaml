@@ -1,11 +1,17 @@
 # MfNeuPAN: perception + prediction + the core planner (planner/neupan's settings), from raw
 # points only. Groups nested under the planner:
-#   python eval/run_irsim.py planner=mfneupan prediction@planner.prediction=constant_velocity
-#   python eval/run_irsim.py planner=mfneupan planner.multiframe.mode=time_indexed
+#   python eval/run_irsim.py planner=mfneupan prediction@planner.prediction=gmm
+#   python eval/run_irsim.py planner=mfneupan prediction@planner.prediction=gmm planner.multiframe.mode=time_indexed
+# Defaults chosen from IR-SIM runs (seeds 0-9, reference routes, successes / collisions):
+#   estimated velocities into the planner (planner_velocities), no virtual points:
+#     dyna_obs 9/1, dyna_non_obs 9/1
+#   GMM union virtual points, no planner velocities: dyna_obs 9/1, dyna_non_obs 7/3
+#   GMM time_indexed, no planner velocities:                        dyna_non_obs 7/3
+#   GMM union + planner velocities: dyna_non_obs 5/5; GMM time_indexed + planner velocities: 6/3
 defaults:
   - neupan
   - /perception@perception: default
-  - /prediction@prediction: gmm
+  - /prediction@prediction: none
   - _self_
 seed: 0                   # prediction key
 multiframe:               # mfneupan_jax.multiframe.MultiFrameConfig
@@ -16,5 +22,5 @@ multiframe:               # mfneupan_jax.multiframe.MultiFrameConfig
   horizon: 10             # = receding
   weight_beta: 0.5        # w = 1 + beta |v| for moving points
   weight_decay: 1.0
-  planner_velocities: false
+  planner_velocities: true  # the planner moves current/history points by t dt v_hat
   max_input_points: 256
