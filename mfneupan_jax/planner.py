@@ -19,11 +19,11 @@ One control step (:func:`step`)
    arithmetic. If more than ``N_d`` points are valid, every ``ceil(n / N_d)``-th valid point (in
    input order, i.e. lidar angle order) is kept: uniform downsampling to at most ``N_d``.
 2. *Reference* (:mod:`mfneupan_jax.path`): progress along the route, ``s_ref``, ``v_ref`` (which
-   ramps to 0 at the route end).
+   ramps to 0 at the route end), shifted sideways where the route ahead is blocked (*Detour*).
 3. *Warm start*: the previous NRMP controls shifted by one step (last one repeated) are the
    nominal controls; the nominal states are their rollout through the nonlinear unicycle from the
    current pose. The ADMM state is shifted the same way.
-4. *PAN*, ``iter_num`` iterations (``lax.fori_loop``): move each point to ``o + t dt v`` for
+4. *PAN*, at most ``iter_num`` iterations (``lax.while_loop``): move each point to ``o + t dt v`` for
    ``t = 0..T``, transform to the robot frame at ``s_bar_t`` and run DUNE on the whole
    ``(T+1, N_d, 2)`` batch; for ``t = 1..T`` keep the ``K`` points of smallest estimated distance
    (``lax.top_k``; invalid points have distance ``+inf`` and are masked), with
@@ -32,9 +32,11 @@ One control step (:func:`step`)
    used by NRMP when it supports it, so the obstacle rows are the first-order model of the
    estimate in the whole pose); solve NRMP; the new nominal is the rollout of
    the NRMP controls. If the nominal moved less than ``iter_threshold`` (max over ``k`` of
-   ``||s_new_k - s_bar_k||``), the remaining iterations are masked out (their result is discarded).
+   ``||s_new_k - s_bar_k||``), the remaining iterations are skipped (under vmap: masked out).
 5. *Output policy*: ``v_out = a v_prev + (1 - a) v*`` (``a = v_filter``, 0 disables) clipped to
-   ``[-max_reverse_speed, max_speed[0]]``, ``w`` clipped to ``+-w_clip``, then the stop policy below. The executed action is ``u_prev`` of the next
+   ``[-max_reverse_speed, speed_limit]`` (``speed_limit = min(max_speed[0], ref_speed +
+   ref_speed_margin)``, also NRMP's upper bound: the ``-eta d`` reward must not make the robot
+   race past obstacles), ``w`` clipped to ``+-w_clip``, then the stop policy below. The executed action is ``u_prev`` of the next
    NRMP solve.
 
 Stop / escape policy (replaces the reference's "output zero below 0.1 m", which freezes the
@@ -51,7 +53,33 @@ robot in front of movers and deadlocks in static worlds):
   NRMP obstacle rows depend on the position only: turning in place can swing a corner of the
   rectangle into an obstacle.)
 * Otherwise the post-processed NRMP action. Reversing is limited to ``max_reverse_speed`` (the NRMP
-  lower speed bound), well below the forward limit, because the lidar does not see behind.
+  lower speed bound, default 0.3 m/s), far below the forward limit, because the lidar does not see
+  behind.
+
+Stall policy (the reference's local minimum: it parks about ``d_max`` in front of an obstacle).
+The cost has true local minima -- wherever every move that gains tracking loses clearance below
+``d_max`` (``-eta d`` outweighs the tracking pull, e.g. a 3 m gap for the 2 m robot) -- and the
+warm-started PAN has spurious fixed points (a plan that keeps deferring its motion to the end of
+the horizon, re-linearized about itself). A step is *stalled* when the progress rate along the
+route is below ``stall_speed`` outside the final approach; the counter ``stall`` (steps) goes up
+on stalled steps and down otherwise, capped at ``(stall_time + stall_relax_time) / dt``.
+
+* Restart: every ``stall_time`` while ``stall >= stall_time / dt`` the warm start is discarded
+  (nominal at rest, fresh ADMM state), a cheap multi-start of the local method.
+* Margin relaxation: with ``r = clip((stall dt - stall_time) / stall_relax_time, 0, 1)`` NRMP
+  uses ``d_max' = d_max + r (min(stall_d_max, d_max) - d_max)`` and ``q_s' = q_s (1 + r
+  (stall_q_gain - 1))``; the hinge on ``d >= d_min`` still keeps the robot off obstacles. Progress
+  lowers ``stall`` again, so the full margin comes back gradually.
+
+Detour (the route itself passes through an obstacle, e.g. the corridor's baffles). Lateral offsets
+``j detour_step``, ``|j detour_step| <= detour_max_offset``, of the whole reference (along the
+left normal of each reference heading) are checked against the current points (not moved): an
+offset is *free* if the robot polygon at every shifted reference pose keeps ``detour_clearance``
+(lower bound ``max_i (G_i q - h_i)`` of the distance). The route itself when free, else the free
+offset nearest the previous one (ties: more clearance), else the previous one. Once the route is
+blocked the offset is held until the progress passes the arc length of the farthest reference
+state at that time (``offset_hold``): the lidar sees only the front, so the blocking obstacle
+can leave the view before it is passed. No offset in the final approach.
 """
 
 from __future__ import annotations
@@ -136,7 +164,7 @@ class PlannerConfig:
     step_time: float = 0.1
     ref_speed: float = 4.0
     max_speed: tuple[float, float] = (8.0, 3.0)
-    max_reverse_speed: float = 1.0
+    max_reverse_speed: float = 0.3
     max_accel: tuple[float, float] = (8.0, 3.0)
     dune_max_num: int = 100
     nrmp_max_num: int = 10
@@ -164,6 +192,15 @@ class PlannerConfig:
     nrmp_scaling_iters: int = _NRMP_DEFAULT.scaling_iters
     nrmp_polish_steps: int = getattr(_NRMP_DEFAULT, "polish_steps", 0)
     heading_sensitivity: bool = True
+    ref_speed_margin: float | None = 1.0
+    stall_speed: float = 0.2
+    stall_time: float = 1.0
+    stall_relax_time: float = 2.0
+    stall_d_max: float = 0.3
+    stall_q_gain: float = 2.5
+    detour_max_offset: float = 3.0
+    detour_step: float = 0.25
+    detour_clearance: float = 0.3
 
     def __post_init__(self):
         if self.receding < 1 or self.step_time <= 0:
@@ -182,7 +219,22 @@ class PlannerConfig:
             raise ValueError("path_window >= 1, path_max_points >= 2 and path_interval > 0 needed")
         if self.ref_speed < 0 or self.ref_decel <= 0 or self.escape_speed < 0 or self.w_clip < 0:
             raise ValueError("ref_speed, escape_speed, w_clip must be >= 0 and ref_decel > 0")
+        if self.ref_speed_margin is not None and self.ref_speed_margin < 0:
+            raise ValueError(f"ref_speed_margin must be >= 0 or None, got {self.ref_speed_margin}")
+        if self.stall_speed < 0 or self.stall_time < 0 or self.stall_relax_time <= 0:
+            raise ValueError("stall_speed, stall_time must be >= 0 and stall_relax_time > 0")
+        if self.detour_max_offset < 0 or self.detour_step <= 0 or self.detour_clearance < 0:
+            raise ValueError("detour_max_offset, detour_clearance must be >= 0, detour_step > 0")
+        if self.stall_d_max < 0:
+            raise ValueError(f"stall_d_max must be >= 0, got {self.stall_d_max}")
         self.nrmp_config  # validates the solver options
+
+    @property
+    def speed_limit(self) -> float:
+        """Upper bound of ``v`` planned and executed: ``min(max_speed[0], ref_speed + margin)``."""
+        if self.ref_speed_margin is None:
+            return float(self.max_speed[0])
+        return float(min(self.max_speed[0], self.ref_speed + self.ref_speed_margin))
 
     @property
     def nrmp_config(self) -> nrmp_lib.NRMPConfig:
@@ -191,7 +243,7 @@ class PlannerConfig:
             dt=self.step_time,
             max_points=self.nrmp_max_num,
             u_min=(-float(self.max_reverse_speed), -float(self.max_speed[1])),
-            u_max=(float(self.max_speed[0]), float(self.max_speed[1])),
+            u_max=(self.speed_limit, float(self.max_speed[1])),
             a_max=(float(self.max_accel[0]), float(self.max_accel[1])),
             **{
                 name: getattr(self, "nrmp_" + name)
@@ -237,6 +289,10 @@ class PlannerState(NamedTuple):
       warm: NRMP ADMM state of the last solve.
       last_action: ``(2,)`` the last executed ``[v, w]``.
       step_count: ``()`` int32 number of steps taken.
+      stall: ``()`` int32 stall counter (steps): +1 while the progress rate is below
+        ``stall_speed``, -1 otherwise (see the stall policy in the module docstring).
+      offset: ``()`` lateral offset (m, left positive) of the reference (detour).
+      offset_hold: ``()`` progress (arc length) before which the offset is not dropped.
     """
 
     path: path_lib.RefPath
@@ -246,6 +302,9 @@ class PlannerState(NamedTuple):
     warm: nrmp_lib.NRMPWarm
     last_action: jax.Array
     step_count: jax.Array
+    stall: jax.Array
+    offset: jax.Array
+    offset_hold: jax.Array
 
 
 class PlannerStats(NamedTuple):
@@ -257,6 +316,10 @@ class PlannerStats(NamedTuple):
     num_points: jax.Array  # int32, valid input points
     num_dune_points: jax.Array  # int32, valid points after downsampling
     danger: jax.Array  # bool, clearance < collision_threshold
+    stall: jax.Array  # int32 stall counter (steps) after this step
+    restart: jax.Array  # bool, the warm start was discarded (stall restart)
+    offset: jax.Array  # lateral offset of the reference (detour), m
+    d_max: jax.Array  # safety margin d_max used by NRMP this step (relaxed while stalled)
     escape: jax.Array  # bool, the NRMP action was replaced by an escape candidate
     progress: jax.Array  # arc length along the route
     remaining: jax.Array  # remaining arc length
@@ -345,6 +408,9 @@ def init_state(cfg: PlannerConfig, path: path_lib.RefPath, pose, velocity=None) 
         warm=nrmp_lib.init_warm(cfg.nrmp_config, _zero_problem(cfg, dtype)),
         last_action=last,
         step_count=jnp.zeros((), jnp.int32),
+        stall=jnp.zeros((), jnp.int32),
+        offset=jnp.zeros((), dtype),
+        offset_hold=jnp.zeros((), dtype),
     )
 
 
@@ -409,6 +475,49 @@ def _min_clearance(dune: DuneParams, poses, pts, valid):
     return jnp.min(dist, axis=-1)
 
 
+def _shift_reference(s_ref, offset):
+    """Moves the reference states ``offset`` metres to the left of their headings."""
+    th = s_ref[:, 2]
+    normal = jnp.stack([-jnp.sin(th), jnp.cos(th)], axis=-1)
+    return jnp.concatenate([s_ref[:, :2] + offset * normal, s_ref[:, 2:]], axis=1)
+
+
+def _detour_offset(cfg: PlannerConfig, dune: DuneParams, ref, offset_prev, hold, pts, valid):
+    """Lateral offset of the reference (see "Detour" in the module docstring).
+
+    Returns ``(offset, hold)``: the offset and the progress before which it is kept.
+
+    Candidates ``j * detour_step`` for ``|j * detour_step| <= detour_max_offset``; a candidate is
+    free if the robot polygon at every shifted reference pose keeps at least ``detour_clearance``
+    to the valid ``pts`` (lower bound ``max_i (G_i q - h_i)`` of the distance, ``G`` unit rows).
+    The route itself (0) when free and the progress has passed ``hold``, else the free candidate
+    nearest the previous offset (ties: more clearance), else the previous offset. While the route
+    is blocked, ``hold`` is the arc length of the last reference state: the lidar sees only the
+    front, so a blocked stretch may drop out of view before the robot has passed it. The final
+    approach uses the route itself.
+    """
+    n = int(math.floor(cfg.detour_max_offset / cfg.detour_step + 1e-9))
+    dtype = ref.s_ref.dtype
+    offs = cfg.detour_step * jnp.arange(-n, n + 1, dtype=dtype)  # (C,)
+    poses = jax.vmap(lambda o: _shift_reference(ref.s_ref, o))(offs)  # (C, T+1, 3)
+    C, T1 = poses.shape[0], poses.shape[1]
+    flat = poses.reshape(C * T1, 3)
+    q = _to_robot_frame(jnp.broadcast_to(pts[None], (C * T1,) + pts.shape), flat)
+    sd = jnp.max(q @ dune.G.T - dune.h[None, None, :], axis=-1)  # (C T1, N) lower bound
+    sd = jnp.where(valid[None, :], sd, jnp.inf)
+    clear = jnp.min(sd.reshape(C, T1 * pts.shape[0]), axis=-1)  # (C,)
+    free = clear >= cfg.detour_clearance
+    score = jnp.abs(offs - offset_prev) - 1e-3 * jnp.minimum(clear, 10.0)
+    best = offs[jnp.argmin(jnp.where(free, score, jnp.inf))]
+    blocked = ~free[n]
+    horizon_end = ref.progress + cfg.receding * cfg.step_time * cfg.ref_speed
+    hold = jnp.where(blocked, jnp.maximum(hold, horizon_end), hold)
+    keep = blocked | (ref.progress < hold)
+    new = jnp.where(keep, jnp.where(jnp.any(free), best, offset_prev), 0.0)
+    final = ref.remaining <= cfg.approach_radius
+    return jnp.where(final, 0.0, new).astype(dtype), hold.astype(dtype)
+
+
 def step(
     params: PlannerParams,
     cfg: PlannerConfig,
@@ -457,13 +566,32 @@ def step(
     K = cfg.nrmp_max_num
     k_sel = min(K, n_d)
 
-    # 2. Reference.
+    # 2. Reference, shifted sideways where the route ahead is blocked (detour).
     ref = _reference(cfg, state.path, pose, state.progress)
+    offset, offset_hold = _detour_offset(
+        cfg, dune, ref, state.offset, state.offset_hold, pts, d_valid & (sidx == -1)
+    )
+    ref = ref._replace(s_ref=_shift_reference(ref.s_ref, offset))
+    # Stall counter, restarts and the relaxed safety margin ("Stall policy", module docstring).
+    rate = (ref.progress - state.progress) / dt
+    stalled = (rate < cfg.stall_speed) & (ref.remaining > cfg.approach_radius)
+    period = max(1, round(cfg.stall_time / dt))
+    cap = period + max(1, round(cfg.stall_relax_time / dt))
+    stall = jnp.clip(state.stall + jnp.where(stalled, 1, -1), 0, cap).astype(jnp.int32)
+    restart = stalled & (stall >= period) & ((state.step_count + 1) % period == 0)
+    relax = jnp.clip(
+        (stall.astype(dtype) * dt - cfg.stall_time) / cfg.stall_relax_time, 0.0, 1.0
+    )
 
-    # 3. Warm start.
+    # 3. Warm start (a restart discards it: the robot at rest is the nominal, fresh ADMM state).
     u_bar = jnp.concatenate([state.u_bar[1:], state.u_bar[-1:]], axis=0)
+    u_bar = jnp.where(restart, jnp.zeros_like(u_bar), u_bar)
     s_bar = rollout(pose, u_bar, dt)
-    warm = _shift_warm(cfg, state.warm)
+    warm = jax.tree.map(
+        lambda a, b: jnp.where(restart, b, a),
+        _shift_warm(cfg, state.warm),
+        nrmp_lib.init_warm(ncfg, _zero_problem(cfg, dtype)),
+    )
 
     t_idx = jnp.arange(T + 1, dtype=jnp.int32)
     world = pts[None] + (t_idx.astype(dtype) * dt)[:, None, None] * vel[None]  # (T+1, N_d, 2)
@@ -472,7 +600,10 @@ def step(
         ((sidx[None, :] == -1) & (t_idx[:, None] >= 0)) | (sidx[None, :] == t_idx[:, None])
     )
     step_valid = step_valid.at[0].set(d_valid & (sidx == -1))
-    weights = params.weights.nrmp()
+    d_max_full = params.weights.d_max
+    d_max = d_max_full + relax * (jnp.minimum(cfg.stall_d_max, d_max_full) - d_max_full)
+    q_s = params.weights.q_s * (1.0 + relax * (cfg.stall_q_gain - 1.0))
+    weights = params.weights._replace(d_max=d_max, q_s=q_s).nrmp()
 
     def features(s_bar):
         q = _to_robot_frame(world, s_bar)
@@ -523,15 +654,18 @@ def step(
         change = jnp.max(jnp.linalg.norm(s_nxt - s_cur, axis=-1))
         return sol, s_nxt, change, jnp.min(dist[0])
 
-    def pan_iter(_, carry):
-        def run(carry):
-            s_cur, sol, _, _, _, used = carry
-            new_sol, s_nxt, change, min_dist = iterate(s_cur, sol.u, sol.warm)
-            return s_nxt, new_sol, change, min_dist, change < cfg.iter_threshold, used + 1
+    def pan_iter(carry):
+        s_cur, sol, _, _, _, used = carry
+        new_sol, s_nxt, change, min_dist = iterate(s_cur, sol.u, sol.warm)
+        return s_nxt, new_sol, change, min_dist, change < cfg.iter_threshold, used + 1
 
-        # Early stop as a mask: once converged, later iterations keep the previous result. (Under
-        # vmap this cond is a select; unbatched it also skips the work.)
-        return lax.cond(carry[4], lambda c: c, run, carry)
+    # Early stop: a while loop, not a cond inside a fixed loop. Unbatched it skips the remaining
+    # iterations; under vmap it runs until every element has stopped and keeps each stopped
+    # element's result (a cond with a batched predicate would become a select that always runs
+    # all iter_num iterations). Not reverse-differentiable; the planner step is not
+    # differentiated (NRMP itself is).
+    def pan_cond(carry):
+        return (carry[5] < cfg.iter_num) & ~carry[4]
 
     # The carried solution starts as zeros holding the warm-start controls and ADMM state.
     shapes = jax.eval_shape(iterate, s_bar, u_bar, warm)
@@ -540,14 +674,14 @@ def step(
     )
     carry = (s_bar, sol_init, jnp.zeros((), dtype), jnp.asarray(jnp.inf, dtype),
              jnp.zeros((), bool), jnp.zeros((), jnp.int32))
-    s_opt, sol, change, min_distance, _, used = lax.fori_loop(0, cfg.iter_num, pan_iter, carry)
+    s_opt, sol, change, min_distance, _, used = lax.while_loop(pan_cond, pan_iter, carry)
 
     # 5. Output policy.
     u_star = sol.u[0]
     a = cfg.v_filter
     # The solver meets its bounds to its tolerance; the command meets them exactly.
     v_out = jnp.clip(
-        a * state.last_action[0] + (1.0 - a) * u_star[0], -cfg.max_reverse_speed, cfg.max_speed[0]
+        a * state.last_action[0] + (1.0 - a) * u_star[0], -cfg.max_reverse_speed, cfg.speed_limit
     )
     w_out = jnp.clip(u_star[1], -cfg.w_clip, cfg.w_clip)
     action = jnp.stack([v_out, w_out]).astype(dtype)
@@ -591,6 +725,9 @@ def step(
         warm=sol.warm,
         last_action=action,
         step_count=state.step_count + 1,
+        stall=stall,
+        offset=offset,
+        offset_hold=offset_hold,
     )
     stats = PlannerStats(
         nrmp=sol.stats,
@@ -599,6 +736,10 @@ def step(
         num_points=jnp.sum(valid.astype(jnp.int32)),
         num_dune_points=jnp.sum(d_valid.astype(jnp.int32)),
         danger=danger,
+        stall=stall,
+        restart=restart,
+        offset=offset,
+        d_max=jnp.asarray(d_max, dtype),
         escape=escaped,
         progress=ref.progress,
         remaining=ref.remaining,

@@ -135,7 +135,7 @@ def test_reverse_speed_limit(dune):
     planner.reset([0.0, 0.0, 0.0])
     _, _, actions, clear = _closed_loop(planner, [0.0, 0.0, 0.0], wall, steps=60)
     assert actions[:, 0].min() >= -CFG.max_reverse_speed - 1e-6
-    assert actions[:, 0].min() < -0.5  # it does reverse here (towards the goal)
+    assert actions[:, 0].min() < -0.5 * CFG.max_reverse_speed  # it does reverse here
     assert clear.min() > 0.0
 
 

@@ -5,7 +5,7 @@ receding: 10
 step_time: 0.1
 ref_speed: 4.0
 max_speed: [8.0, 3.0]
-max_reverse_speed: 1.0      # the lidar sees only the front: reversing stays slow
+max_reverse_speed: 0.3      # the lidar sees only the front: reversing stays slow (blind)
 max_accel: [8.0, 3.0]
 dune_max_num: 100
 nrmp_max_num: 10
@@ -25,6 +25,20 @@ v_filter: 0.0
 w_clip: 3.0
 # NRMP solver options (nrmp_iterations, nrmp_stages, nrmp_rho, ...) default to NRMPConfig's.
 heading_sensitivity: true  # NRMP sees d(clearance)/d(heading) (needs nrmp lam_th support)
+ref_speed_margin: 1.0      # v <= ref_speed + margin (planned and executed); null: max_speed only
+# Stall policy: progress rate below stall_speed for stall_time -> restart PAN from rest (every
+# stall_time while stalled) and relax d_max towards stall_d_max (q_s up by stall_q_gain) over
+# stall_relax_time; undone as progress resumes.
+stall_speed: 0.2
+stall_time: 1.0
+stall_relax_time: 2.0
+stall_d_max: 0.3
+stall_q_gain: 2.5
+# Detour: lateral reference offsets (step, max) tried when the route ahead is blocked (the robot
+# at a reference pose closer than detour_clearance to a point).
+detour_max_offset: 3.0
+detour_step: 0.25
+detour_clearance: 0.3
 weights:
   q_s: 0.4
   p_u: 0.4
