@@ -89,7 +89,7 @@ class MultiFrameConfig:
     weight_beta: float = 0.5
     weight_decay: float = 1.0
     planner_velocities: bool = True
-    max_input_points: int = 256
+    max_input_points: int = 128
 
     def __post_init__(self):
         if self.mode not in _MODES:
@@ -203,22 +203,31 @@ _perceive_predict_jit = jax.jit(perceive_predict, static_argnums=(0, 1, 2))
 
 
 def bench_perception(
+    repeats: int = 200,
+    warmup: int = 1,
+    *,
     pcfg: PerceptionConfig | None = None,
     qcfg: PredictionConfig | None = None,
     mcfg: MultiFrameConfig | None = None,
-    kind: str = "scan",
+    kind: str | None = None,
     num_points: int | None = None,
-    frames: int = 200,
     seed: int = 0,
-) -> dict[str, float]:
+) -> dict:
     """Latency of one jitted perception + prediction + assembly frame, in ms.
 
     ``kind="scan"``: a 100-beam 180-degree 2-D scan of moving circles; ``kind="cloud"``: a
-    ``num_points`` (default 20,000) 3-D cloud (walls, a floor, moving boxes). Call with the
-    single-thread XLA flags set before jax is imported. Returns wall-clock ``{"median", "p95"}``
-    and the process CPU time ``{"cpu_median", "cpu_p95"}`` (robust to other processes sharing the
-    cores), the first, compiling call excluded.
+    ``num_points`` (default 20,000) 3-D cloud (walls, a floor, moving boxes), default configs
+    (the cloud with ``max_points=256``). Call with the single-thread XLA flags set before jax is
+    imported. Returns wall-clock ``{"median", "p95"}`` and the process CPU time
+    ``{"cpu_median", "cpu_p95"}`` (less sensitive to other processes sharing the cores) over
+    ``repeats`` frames after ``warmup`` (compiling) calls. With ``kind=None``:
+    ``{"perception_ms": <scan>, "perception_3d_ms": <cloud>}`` (``eval/bench_latency.py`` keys).
     """
+    if kind is None:
+        kw = dict(pcfg=pcfg, qcfg=qcfg, mcfg=mcfg, num_points=num_points, seed=seed)
+        return {"perception_ms": bench_perception(repeats, warmup, kind="scan", **kw),
+                "perception_3d_ms": bench_perception(repeats, warmup, kind="cloud", **kw)}
+    frames = int(repeats)
     rng = np.random.default_rng(seed)
     qcfg = qcfg or PredictionConfig()
     mcfg = mcfg or MultiFrameConfig()
@@ -258,8 +267,8 @@ def bench_perception(
     frames_np = [frame(t) for t in range(min(frames, 50))]
     inputs = [(jnp.asarray(p), jnp.asarray(m)) for p, m in frames_np]
     pose = jnp.zeros((3,), jnp.float32)
-    out = _perceive_predict_jit(pcfg, qcfg, mcfg, state, key, *inputs[0], pose)
-    jax.block_until_ready(out)
+    for _ in range(max(int(warmup), 1)):
+        jax.block_until_ready(_perceive_predict_jit(pcfg, qcfg, mcfg, state, key, *inputs[0], pose))
     ts, cpu = [], []
     for t in range(frames):
         p, m = inputs[t % len(inputs)]

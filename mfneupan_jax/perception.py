@@ -509,6 +509,11 @@ def kalman_update(x, P, z, R):
     return x, 0.5 * (P + P.T)
 
 
+def _outer_dot(a, b):
+    """``a @ b.T`` for ``(n, 2)``, ``(m, 2)`` as two broadcasts (a K=2 dot is slow on CPU)."""
+    return a[:, 0:1] * b[None, :, 0] + a[:, 1:2] * b[None, :, 1]
+
+
 def kalman_update_velocity(x, P, zv, Rv):
     """Update with a velocity measurement ``zv (2,)`` (``H_v = [0, I]``)."""
     S = P[2:, 2:] + Rv
@@ -541,7 +546,7 @@ def icp_velocity(cfg: PerceptionConfig, points, mask, labels, match, track_id, v
     # normals of the previous scan: perpendicular to the nearest same-track neighbour
     Mp = prev_points.shape[0]
     q2 = jnp.sum(prev_points * prev_points, axis=-1)
-    pd2 = q2[:, None] + q2[None, :] - 2.0 * (prev_points @ prev_points.T)
+    pd2 = q2[:, None] + q2[None, :] - 2.0 * _outer_dot(prev_points, prev_points)
     psame = (prev_track_id[:, None] == prev_track_id[None, :]) & prev_mask[None, :] & ~jnp.eye(Mp, dtype=bool)
     nb = jnp.argmin(jnp.where(psame, pd2, jnp.inf), axis=1)
     tang = prev_points[nb] - prev_points
@@ -549,7 +554,7 @@ def icp_velocity(cfg: PerceptionConfig, points, mask, labels, match, track_id, v
     normal = jnp.stack([-tang[:, 1], tang[:, 0]], axis=-1)  # (M', 2)
     # |p_i - q_j - t_i|^2 = |p_i - q_j|^2 - 2 (p_i - q_j).t_i + |t_i|^2, without (M, M', 2) arrays
     p2 = jnp.sum(points * points, axis=-1)
-    D0 = p2[:, None] + q2[None, :] - 2.0 * (points @ prev_points.T)
+    D0 = p2[:, None] + q2[None, :] - 2.0 * _outer_dot(points, prev_points)
     D0 = jnp.where(same, D0, jnp.inf)
     trim2 = cfg.icp_trim * cfg.icp_trim
     ownf = own.astype(jnp.float32)
@@ -558,7 +563,7 @@ def icp_velocity(cfg: PerceptionConfig, points, mask, labels, match, track_id, v
     def body(_, carry):
         t, _ = carry
         ti = t[slot]  # (M, 2)
-        cross = jnp.sum(points * ti, axis=-1)[:, None] - ti @ prev_points.T  # (p_i - q_j) . t_i
+        cross = jnp.sum(points * ti, axis=-1)[:, None] - _outer_dot(ti, prev_points)  # (p_i - q_j) . t_i
         d2 = D0 - 2.0 * cross + jnp.sum(ti * ti, axis=-1)[:, None]
         j = jnp.argmin(d2, axis=1)
         ok = jnp.take_along_axis(d2, j[:, None], axis=1)[:, 0] <= trim2

@@ -115,8 +115,10 @@ def test_config_validation():
 
 
 def test_bench_perception_runs():
-    r = MF.bench_perception(kind="scan", frames=5)
+    r = MF.bench_perception(repeats=5, kind="scan")
     assert {"median", "p95"} <= set(r) and r["median"] > 0
+    both = MF.bench_perception(repeats=2, warmup=1)
+    assert set(both) == {"perception_ms", "perception_3d_ms"}
 
 
 @pytest.mark.slow

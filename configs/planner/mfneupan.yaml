@@ -23,4 +23,4 @@ multiframe:               # mfneupan_jax.multiframe.MultiFrameConfig
   weight_beta: 0.5        # w = 1 + beta |v| for moving points
   weight_decay: 1.0
   planner_velocities: true  # the planner moves current/history points by t dt v_hat
-  max_input_points: 256
+  max_input_points: 128    # raw points per frame (IR-SIM: 100 beams); more are subsampled
