@@ -209,15 +209,26 @@ def condense(cfg: NRMPConfig, problem: NRMPProblem):
     T = cfg.horizon
     dtype = problem.s0.dtype
     A, B, c = linearize(problem.s_bar[:-1], problem.u_bar, cfg.dt)
-    eye_t = jnp.eye(T, dtype=dtype)
-    # L = I - blocksub(A_1..A_{T-1}); rows k (state s_{k+1}), cols k-1 (state s_k).
-    sub = jnp.einsum("kij,kl->kilj", A[1:], eye_t[1:, 1:]).reshape(3 * (T - 1), 3 * (T - 1))
-    L = jnp.eye(3 * T, dtype=dtype) - jnp.pad(sub, ((3, 0), (0, 3)))
-    Bblk = jnp.einsum("kij,kl->kilj", B, eye_t).reshape(3 * T, 2 * T)
-    r = c.at[0].add(A[0] @ problem.s0).reshape(3 * T, 1)
-    sol = solve_triangular(L, jnp.concatenate([Bblk, r], axis=1), lower=True, unit_diagonal=True)
-    Su = sol[:, : 2 * T].reshape(T, 3, 2 * T)
-    S0 = sol[:, 2 * T].reshape(T, 3)
+    # The unicycle Jacobian is A_k = I + a_k e_th^T with a_k = A_k[:2, 2] (the heading moves the
+    # position, nothing moves the heading), so products of A_k are I + (sum of a_k) e_th^T and the
+    # condensed maps are prefix sums (elementwise; no triangular solve):
+    #   th_{t+1} = th_0 + sum_{j<=t} (B_j[2] u_j + c_j[2]),
+    #   p_{t+1}  = p_0 + sum_{j<=t} (a_j th_j + B_j[:2] u_j + c_j[:2]).
+    a = A[:, :2, 2]  # (T, 2)
+    low = jnp.tril(jnp.ones((T, T), dtype))  # low[t, j] = [j <= t]
+    # d th_{t+1} / d u_j = [j <= t] B_j[2]
+    Sth_u = low[:, :, None] * B[None, :, 2, :]  # (T, T, 2) [t, j, :]
+    # d p_{t+1} / d u_j = [j <= t] (B_j[:2] + sum_{j < i <= t} a_i B_j[2])
+    cum = jnp.cumsum(a, axis=0)  # cum[t] = sum_{i<=t} a_i
+    between = (cum[:, None, :] - cum[None, :, :]) * low[:, :, None]  # [t, j]: sum_{j<i<=t} a_i
+    Sp_u = low[:, :, None, None] * B[None, :, :2, :] + between[..., :, None] * B[None, :, 2, None, :]
+    Su = jnp.concatenate([Sp_u, Sth_u[:, :, None, :]], axis=2)  # (T, T, 3, 2) [t, j, row, col]
+    Su = Su.transpose(0, 2, 1, 3).reshape(T, 3, 2 * T)
+    # Free response (u = 0): heading first, then the positions it drives.
+    th_free = problem.s0[2] + jnp.cumsum(c[:, 2])  # th_{t+1}
+    th_k = jnp.concatenate([problem.s0[2:3], th_free[:-1]])  # th_t, t = 0..T-1
+    p_free = problem.s0[None, :2] + jnp.cumsum(a * th_k[:, None] + c[:, :2], axis=0)
+    S0 = jnp.concatenate([p_free, th_free[:, None]], axis=1).astype(dtype)
     return S0, Su
 
 
@@ -365,6 +376,13 @@ def init_warm(cfg: NRMPConfig, problem: NRMPProblem) -> NRMPWarm:
     )
 
 
+def _spd_inverse(K):
+    """Inverse of a small SPD matrix: Cholesky, one triangular solve, ``L^-T L^-1``."""
+    L = jnp.linalg.cholesky(K)
+    Li = solve_triangular(L, jnp.eye(K.shape[0], dtype=K.dtype), lower=True)
+    return Li.T @ Li
+
+
 def _prox(v, lo, hi, c, b, rho, is_hinge):
     """Row-wise prox of ``f_j / rho_j`` at ``v``: box projection or squared-hinge prox."""
     z_box = jnp.clip(v, lo, hi)
@@ -452,6 +470,7 @@ def solve(
     P = cs * D[:, None] * qp.P * D[None, :]
     q = cs * D * qp.q
     A = E[:, None] * qp.A * D[None, :]
+    At = A.T  # (n, m), the layout in which ``x @ At`` is a fast matvec on CPU
     lo, hi = E * qp.lo, E * qp.hi
     c = cs * qp.c / E**2
     b = E * qp.b
@@ -478,6 +497,7 @@ def solve(
         return r_p, r_d, n_p, n_d
 
     iters_per_stage = cfg.iterations // cfg.stages
+    one = jnp.ones((1,), dtype)
     eye_n = jnp.eye(n, dtype=dtype)
 
     def stage(carry, stage_idx):
@@ -491,15 +511,17 @@ def solve(
         new_scale = jnp.clip(rho_scale * ratio, 1e-6 / cfg.rho, 1e6 / cfg.rho)
         rho_scale = lax.stop_gradient(jnp.where(stage_idx > 0, new_scale, rho_scale))
         rho = rho_rows * rho_scale
-        Kmat = P + sigma * eye_n + A.T @ (rho[:, None] * A)
-        Kinv = cho_solve(cho_factor(Kmat, lower=True), eye_n)
-        KAt = Kinv @ A.T  # (n, m)
-        Kq = Kinv @ q
+        # Per stage one explicit inverse and one combined matrix, so that an iteration is two
+        # small dense matvecs and one fused elementwise update (no solves inside the loop):
+        #   x~ = K^{-1} (A^T (rho z - y) - q) = G [rho z - y; 1].
+        Kinv = _spd_inverse(P + sigma * eye_n + At @ (rho[:, None] * A))
+        G = Kinv @ jnp.concatenate([At, -q[:, None]], axis=1)  # (n, m + 1)
+        x_of = lambda z, y: G @ jnp.concatenate([rho * z - y, one])  # noqa: E731
 
         def it(carry, _):
             x, z, y = carry
-            xt = sigma * (Kinv @ x) - Kq + KAt @ (rho * z - y)
-            zt = A @ xt
+            xt = x_of(z, y)
+            zt = xt @ At
             x_new = alpha * xt + (1.0 - alpha) * x
             v = alpha * zt + (1.0 - alpha) * z
             z_new = _prox(v + y / rho, lo, hi, c, b, rho, is_hinge)
