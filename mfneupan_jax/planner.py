@@ -73,13 +73,18 @@ on stalled steps and down otherwise, capped at ``(stall_time + stall_relax_time)
 
 Detour (the route itself passes through an obstacle, e.g. the corridor's baffles). Lateral offsets
 ``j detour_step``, ``|j detour_step| <= detour_max_offset``, of the whole reference (along the
-left normal of each reference heading) are checked against the current points (not moved): an
+left normal of each reference heading) are checked, while stalled (``stall >= stall_time / dt``),
+against the current points (not moved; a detour is an escape, not a way to dodge movers): an
 offset is *free* if the robot polygon at every shifted reference pose keeps ``detour_clearance``
 (lower bound ``max_i (G_i q - h_i)`` of the distance). The route itself when free, else the free
 offset nearest the previous one (ties: more clearance), else the previous one. Once the route is
 blocked the offset is held until the progress passes the arc length of the farthest reference
 state at that time (``offset_hold``): the lidar sees only the front, so the blocking obstacle
-can leave the view before it is passed. No offset in the final approach.
+can leave the view before it is passed. When not stalled the offset is kept until the progress
+passes ``offset_hold``, then dropped. No offset in the final approach. While stalled or detouring,
+the reference headings get the line-of-sight correction ``atan2(-e, los_lookahead)`` (``e`` the
+robot's signed lateral error to the shifted reference line at ``k = 0``): linearized at rest the
+unicycle cannot move sideways, so a lateral error alone gives NRMP no reason to turn.
 """
 
 from __future__ import annotations
@@ -201,6 +206,7 @@ class PlannerConfig:
     detour_max_offset: float = 3.0
     detour_step: float = 0.25
     detour_clearance: float = 0.3
+    los_lookahead: float = 2.0
 
     def __post_init__(self):
         if self.receding < 1 or self.step_time <= 0:
@@ -225,6 +231,8 @@ class PlannerConfig:
             raise ValueError("stall_speed, stall_time must be >= 0 and stall_relax_time > 0")
         if self.detour_max_offset < 0 or self.detour_step <= 0 or self.detour_clearance < 0:
             raise ValueError("detour_max_offset, detour_clearance must be >= 0, detour_step > 0")
+        if self.los_lookahead <= 0:
+            raise ValueError(f"los_lookahead must be > 0, got {self.los_lookahead}")
         if self.stall_d_max < 0:
             raise ValueError(f"stall_d_max must be >= 0, got {self.stall_d_max}")
         self.nrmp_config  # validates the solver options
@@ -482,10 +490,14 @@ def _shift_reference(s_ref, offset):
     return jnp.concatenate([s_ref[:, :2] + offset * normal, s_ref[:, 2:]], axis=1)
 
 
-def _detour_offset(cfg: PlannerConfig, dune: DuneParams, ref, offset_prev, hold, pts, valid):
+def _detour_offset(
+    cfg: PlannerConfig, dune: DuneParams, ref, offset_prev, hold, pts, valid, choose
+):
     """Lateral offset of the reference (see "Detour" in the module docstring).
 
-    Returns ``(offset, hold)``: the offset and the progress before which it is kept.
+    Returns ``(offset, hold)``: the offset and the progress before which it is kept. A new offset
+    is chosen only when ``choose`` (stalled); otherwise the previous one is kept until the
+    progress passes ``hold``, then the route itself is used.
 
     Candidates ``j * detour_step`` for ``|j * detour_step| <= detour_max_offset``; a candidate is
     free if the robot polygon at every shifted reference pose keeps at least ``detour_clearance``
@@ -510,10 +522,14 @@ def _detour_offset(cfg: PlannerConfig, dune: DuneParams, ref, offset_prev, hold,
     score = jnp.abs(offs - offset_prev) - 1e-3 * jnp.minimum(clear, 10.0)
     best = offs[jnp.argmin(jnp.where(free, score, jnp.inf))]
     blocked = ~free[n]
+    hold_prev = hold
     horizon_end = ref.progress + cfg.receding * cfg.step_time * cfg.ref_speed
     hold = jnp.where(blocked, jnp.maximum(hold, horizon_end), hold)
     keep = blocked | (ref.progress < hold)
-    new = jnp.where(keep, jnp.where(jnp.any(free), best, offset_prev), 0.0)
+    chosen = jnp.where(keep, jnp.where(jnp.any(free), best, offset_prev), 0.0)
+    kept = jnp.where(ref.progress < hold_prev, offset_prev, 0.0)
+    new = jnp.where(choose, chosen, kept)
+    hold = jnp.where(choose, hold, hold_prev)
     final = ref.remaining <= cfg.approach_radius
     return jnp.where(final, 0.0, new).astype(dtype), hold.astype(dtype)
 
@@ -566,13 +582,9 @@ def step(
     K = cfg.nrmp_max_num
     k_sel = min(K, n_d)
 
-    # 2. Reference, shifted sideways where the route ahead is blocked (detour).
+    # 2. Reference; stall counter, restarts and the relaxed safety margin ("Stall policy" in the
+    # module docstring); the reference shifted sideways where the route is blocked ("Detour").
     ref = _reference(cfg, state.path, pose, state.progress)
-    offset, offset_hold = _detour_offset(
-        cfg, dune, ref, state.offset, state.offset_hold, pts, d_valid & (sidx == -1)
-    )
-    ref = ref._replace(s_ref=_shift_reference(ref.s_ref, offset))
-    # Stall counter, restarts and the relaxed safety margin ("Stall policy", module docstring).
     rate = (ref.progress - state.progress) / dt
     stalled = (rate < cfg.stall_speed) & (ref.remaining > cfg.approach_radius)
     period = max(1, round(cfg.stall_time / dt))
@@ -582,6 +594,18 @@ def step(
     relax = jnp.clip(
         (stall.astype(dtype) * dt - cfg.stall_time) / cfg.stall_relax_time, 0.0, 1.0
     )
+    offset, offset_hold = _detour_offset(
+        cfg, dune, ref, state.offset, state.offset_hold, pts, d_valid & (sidx == -1),
+        stall >= period,
+    )
+    s_ref = _shift_reference(ref.s_ref, offset)
+    # Line-of-sight headings: at rest the linearized unicycle cannot move sideways, so a lateral
+    # error alone gives NRMP no reason to turn; aim the reference headings back at the line.
+    los = ((stall >= period) | (offset != 0.0)) & (ref.remaining > cfg.approach_radius)
+    th0 = s_ref[0, 2]
+    lat = jnp.dot(pose[:2] - s_ref[0, :2], jnp.stack([-jnp.sin(th0), jnp.cos(th0)]))
+    turn = jnp.where(los, jnp.arctan2(-lat, cfg.los_lookahead), 0.0)
+    ref = ref._replace(s_ref=s_ref.at[:, 2].add(turn))
 
     # 3. Warm start (a restart discards it: the robot at rest is the nominal, fresh ADMM state).
     u_bar = jnp.concatenate([state.u_bar[1:], state.u_bar[-1:]], axis=0)

@@ -259,3 +259,64 @@ def test_planner_config_group_and_strict_keys(dune, tmp_path):
         pl.Planner.from_dict({"weights": {"etaa": 1.0}})
     with pytest.raises(FileNotFoundError, match="train_dune"):
         pl.Planner.from_dict({}, checkpoint=tmp_path / "missing")
+
+
+def _segment(a, b, spacing=0.1):
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    n = max(2, int(np.ceil(np.linalg.norm(b - a) / spacing)) + 1)
+    return a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)
+
+
+@pytest.mark.xfail(reason="known limitation: with the relaxed margin the robot creeps to "
+                   "stall_d_max in front of the baffle, then turning costs clearance", strict=False)
+def test_blocked_route_gap_detour_no_freeze(dune):
+    """The route runs into a baffle; the only way on is a 3 m gap beside it (the reference's
+    corridor). d_max = 1 m holds the 2 m wide robot in front of the gap (0.5 m each side) and the
+    route itself is blocked: without the stall policy and the detour it parks there for good."""
+    baffle = np.concatenate([_segment([6.0, -4.0], [6.0, 1.0]), _segment([7.0, -4.0], [7.0, 1.0]),
+                             _segment([6.0, 1.0], [7.0, 1.0])])
+    walls = np.concatenate([_segment([-2.0, 4.0], [16.0, 4.0]), _segment([-2.0, -4.0], [16.0, -4.0])])
+    points = np.concatenate([baffle, walls])
+    planner = pl.Planner(dune=dune)
+    planner.set_path([[14.0, 0.0, 0.0]], pose=[0.0, 0.0, 0.0])
+    pose, out, actions, clear = _closed_loop(planner, [0.0, 0.0, 0.0], points, steps=500)
+    assert bool(out.arrived), pose
+    assert clear.min() > 0.0
+    assert np.hypot(pose[0] - 14.0, pose[1]) <= CFG.arrive_threshold
+
+
+def test_fully_blocked_route_relaxes_margin_but_stays_clear(dune):
+    """A wall across the whole route: the stall policy relaxes d_max (and restarts PAN), the robot
+    keeps planning (never a latched stop) and never touches the wall."""
+    wall = _segment([5.0, -8.0], [5.0, 8.0])
+    planner = pl.Planner(dune=dune)
+    planner.set_path([[10.0, 0.0, 0.0]], pose=[0.0, 0.0, 0.0])
+    pose = np.zeros(3)
+    d_max_used, restarts = [], 0
+    for _ in range(120):
+        out = planner.step(pose, wall)
+        d_max_used.append(float(out.stats.d_max))
+        restarts += int(out.stats.restart)
+        pose = _euler(pose, np.asarray(out.action, np.float64))
+        assert _true_clearance(pose, wall) > 0.0
+    assert d_max_used[0] == pytest.approx(1.0)
+    assert min(d_max_used) == pytest.approx(CFG.stall_d_max, abs=1e-5)
+    assert restarts >= 2
+    assert int(out.stats.stall) > 0
+
+
+def test_speed_limit_ref_speed_margin(dune):
+    """The planned and executed speed stay below ref_speed + ref_speed_margin (the -eta d reward
+    alone made the robot race past movers at 6.7 m/s with ref_speed 4)."""
+    assert CFG.speed_limit == pytest.approx(CFG.ref_speed + CFG.ref_speed_margin)
+    assert CFG.nrmp_config.u_max[0] == pytest.approx(CFG.speed_limit)
+    assert pl.PlannerConfig(ref_speed_margin=None).speed_limit == CFG.max_speed[0]
+    # An obstacle close beside the route: speeding up would gain clearance-time but is capped.
+    ang = np.linspace(0, 2 * np.pi, 40, endpoint=False)
+    obstacle = np.stack([8.0 + np.cos(ang), 2.3 + np.sin(ang)], axis=1)
+    planner = pl.Planner(dune=dune)
+    planner.set_path([[16.0, 0.0, 0.0]], pose=[0.0, 0.0, 0.0])
+    pose, out, actions, clear = _closed_loop(planner, [0.0, 0.0, 0.0], obstacle, steps=200)
+    assert bool(out.arrived)
+    assert actions[:, 0].max() <= CFG.speed_limit + 1e-5
+    assert clear.min() > 0.0

@@ -39,6 +39,7 @@ stall_q_gain: 2.5
 detour_max_offset: 3.0
 detour_step: 0.25
 detour_clearance: 0.3
+los_lookahead: 2.0         # m; line-of-sight reference headings while stalled or detouring
 weights:
   q_s: 0.4
   p_u: 0.4
