@@ -10,31 +10,37 @@ Frames: everything here is in the *world frame*. Shapes use ``T`` (horizon, stat
 * ``d: (T,)`` safety distances ``d_t``, ``t = 1..T`` (index ``t-1``).
 * Obstacle data per horizon step ``t = 1..T`` (index ``t-1``): points ``o: (T, K, 2)``, DUNE
   features ``lam: (T, K, 2)`` and ``mu_h = mu^T h: (T, K)``, weights ``w: (T, K)`` and a boolean
-  ``mask: (T, K)`` (``False`` = padding; its values may be anything, NaN included).
+  ``mask: (T, K)`` (``False`` = padding; its values may be anything, NaN included). Optional
+  heading sensitivity ``lam_th: (T, K)`` (``d estimate / d th`` at ``s_bar_t``; ``None`` = 0).
 
 Problem (``q_s`` scalar or per coordinate, ``*`` elementwise)::
 
     min  sum_{k=0..T} ||q_s * (s_k - s_ref_k)||^2 + sum_{k=0..T-1} (p_u (v_k - v_ref_k))^2
          + (bk/2) sum_{k=0..T} ||s_k - s_bar_k||^2 - eta sum_t d_t
-         + (rho_1/2) sum_{t,i} mask w_{t,i} min(0, lam_{t,i}^T (p_t - o_{t,i}) - mu_h_{t,i} - d_t)^2
+         + (rho_1/2) sum_{t,i} mask w_{t,i} min(0, g_{t,i})^2,
+    g_{t,i} = lam_{t,i}^T (p_t - o_{t,i}) + lam_th_{t,i} (th_t - th_bar_t) - mu_h_{t,i} - d_t
     s.t. s_{k+1} = A_k s_k + B_k u_k + c_k   (linearized unicycle about (s_bar, u_bar)),  s_0 given,
          u_min <= u_k <= u_max,  |u_0 - u_prev| <= a_max dt,  |u_{k+1} - u_k| <= a_max dt,
          d_min <= d_t <= d_max.
 
 Method
 ------
-1. *Condense* the dynamics: stacking ``S = [s_1; ..; s_T]`` gives ``L S = B u + r`` with ``L`` unit
-   block-lower-bidiagonal, so ``S = S0 + Su u`` (one triangular solve). The decision vector is
-   ``x = [u_0, .., u_{T-1}, d_1, .., d_T]`` (``n = 3T``).
+1. *Condense* the dynamics: ``S = [s_1; ..; s_T] = S0 + Su u``. The unicycle Jacobians are
+   ``A_k = I + a_k e_th^T`` (heading drives position only), so their products are
+   ``I + (sum a_k) e_th^T`` and ``S0``, ``Su`` are prefix sums (elementwise, no solve). The
+   decision vector is ``x = [u_0, .., u_{T-1}, d_1, .., d_T]`` (``n = 3T``).
 2. The problem becomes ``min 1/2 x^T P x + q^T x + sum_j f_j((A x)_j)`` with rows of ``A``: the
    ``u`` box (``2T``), the rates (``2T``, the first one against ``u_prev``), the ``d`` box (``T``)
    -- ``f_j`` the indicator of ``[l_j, u_j]`` -- and one row per obstacle point (``T K``), ``f_j(z) =
    (c_j/2) min(0, z + b_j)^2`` with ``c_j = rho_1 w_j`` (closed-form prox).
 3. OSQP-style ADMM (Stellato et al. 2020) on that splitting, with Ruiz equilibration, per-row
    ``rho`` (hinge rows scaled by ``rho_hinge_factor``), over-relaxation ``alpha`` and a fixed
-   number of stages; each stage re-adapts ``rho`` from the residual ratio, factors the small
-   ``n x n`` matrix ``P + sigma I + A^T R A`` once, then runs a fixed number of iterations in
-   ``lax.scan``. Everything is a static-shape, branch-free computation: jit, vmap and reverse-mode
+   number of stages; each stage re-adapts ``rho`` from the residual ratio, inverts the small
+   ``n x n`` matrix ``K = P + sigma I + A^T R A`` once (Cholesky) and forms
+   ``G = K^{-1} [A^T, -q]``, then runs a fixed number of iterations in ``lax.scan``, each two
+   small matvecs (``x~ = G [rho z - y; 1]``, ``z~ = A x~``) and fused elementwise updates
+   (``sigma`` only regularizes ``K``: the x-update has no proximal term, ``A`` has full column
+   rank through the box rows). Everything is a static-shape, branch-free computation: jit, vmap and reverse-mode
    autodiff (by unrolling) all work; the preconditioner (scaling, ``rho``) is treated as a
    constant under differentiation (``stop_gradient``), which leaves the fixed point unchanged.
 4. OSQP-style *polishing*: from the active set the ADMM iterate suggests (box rows outside their
@@ -56,7 +62,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jax.scipy.linalg import cho_factor, cho_solve, lu_factor, lu_solve, solve_triangular
+from jax.scipy.linalg import lu_factor, lu_solve, solve_triangular
 
 from mfneupan_jax.robot import linearize
 
@@ -88,7 +94,7 @@ class NRMPConfig:
       stages: number of rho-adaptation/refactorization stages (``iterations % stages == 0``).
       rho: initial ADMM penalty for constraint rows (scaled space).
       rho_hinge_factor: penalty multiplier for obstacle (squared-hinge) rows.
-      sigma: proximal regularization of ``x``.
+      sigma: regularization of the x-update matrix ``K``.
       alpha: over-relaxation in ``(0, 2)``.
       scaling_iters: Ruiz equilibration passes (0 disables scaling).
       unroll: ``lax.scan`` unroll factor of the inner iteration loop.
@@ -489,7 +495,7 @@ def solve(
     def residuals(x, z, y):
         Ax = A @ x
         Px = P @ x
-        Aty = A.T @ y
+        Aty = At @ y
         r_p = jnp.max(jnp.abs(Ax - z))
         r_d = jnp.max(jnp.abs(Px + q + Aty))
         n_p = jnp.maximum(jnp.max(jnp.abs(Ax)), jnp.max(jnp.abs(z)))
@@ -559,9 +565,11 @@ def solve(
     d = x_u[2 * T :]
     s = jnp.concatenate([problem.s0[None].astype(dtype), qp.S0 + qp.Su @ x_u[: 2 * T]], axis=0)
 
-    r_p = jnp.max(jnp.abs(qp.A @ x_u - z_u))
-    r_d = jnp.max(jnp.abs(qp.P @ x_u + qp.q + qp.A.T @ y_u))
-    Ax = qp.A[:n_box] @ x_u
+    # Residuals from the scaled matrices (three matvecs), unscaled row/column-wise.
+    ax = x @ At
+    r_p = jnp.max(jnp.abs((ax - z) / E))
+    r_d = jnp.max(jnp.abs((P @ x + q + At @ y) / (cs * D)))
+    Ax = (ax / E)[:n_box]
     viol = jnp.max(jnp.maximum(jnp.maximum(qp.lo[:n_box] - Ax, Ax - qp.hi[:n_box]), 0.0))
     stats = NRMPStats(
         iterations=jnp.asarray(cfg.iterations, jnp.int32),
