@@ -16,7 +16,10 @@ candidates nearest the robot:
 
   - ``union`` (the paper): every point, virtual ones included, constrains every step (``-1``).
   - ``time_indexed``: the virtual point of step ``j`` constrains horizon step ``j`` only
-    (``j > horizon`` is dropped); current and history points constrain every step.
+    (``j > horizon`` is dropped); a current point that has virtual points (a prediction source)
+    gets ``0``: it constrains the current pose (the planner's clearance check) and no future step,
+    where its virtual points stand in for it. Static points, moving points without virtual points
+    and history points constrain every step.
 
 * ``source``: 0 current, 1 history, 2 virtual.
 
@@ -116,8 +119,12 @@ def _speed(v):
 
 
 def assemble(cfg: MultiFrameConfig, qcfg: PredictionConfig, per: PerceptionOutput,
-             pred: Prediction, pose) -> MultiFrameSet:
-    """Builds the multi-frame set (module docstring) from one perception output and prediction."""
+             pred: Prediction, pose, predicted=None) -> MultiFrameSet:
+    """Builds the multi-frame set (module docstring) from one perception output and prediction.
+
+    ``predicted``: optional ``(M,)`` bool, current points with virtual points (``time_indexed``
+    gives them step index 0); ``None``: none.
+    """
     thr = qcfg.speed_threshold
 
     def base_weight(v):
@@ -129,6 +136,8 @@ def assemble(cfg: MultiFrameConfig, qcfg: PredictionConfig, per: PerceptionOutpu
     msk = [per.mask]
     w = [base_weight(per.velocities)]
     sidx = [jnp.full(per.mask.shape, -1, jnp.int32)]
+    if cfg.mode == "time_indexed" and predicted is not None:
+        sidx = [jnp.where(predicted & per.mask, 0, -1).astype(jnp.int32)]
     src = [jnp.zeros(per.mask.shape, jnp.int32)]
     if cfg.use_history and per.history_mask.shape[0] > 0:
         pts.append(per.history_points)
@@ -195,7 +204,9 @@ def perceive_predict(pcfg: PerceptionConfig, qcfg: PredictionConfig, mcfg: Multi
     S = min(mcfg.max_sources, per.points.shape[0])
     top, sel = lax.top_k(jnp.where(moving, -jnp.sum(rel * rel, axis=-1), -jnp.inf), S)
     pred = prediction_lib.predict(qcfg, sub, per.points[sel], per.velocities[sel], jnp.isfinite(top))
-    mf = assemble(mcfg, qcfg, per, pred, pose)
+    has_virtual = jnp.isfinite(top) & jnp.any(pred.mask, axis=1)
+    predicted = jnp.zeros(per.mask.shape, bool).at[sel].max(has_virtual)
+    mf = assemble(mcfg, qcfg, per, pred, pose, predicted)
     return state, key, mf, per, pred
 
 

@@ -9,7 +9,9 @@ points per horizon step given to NRMP, ``E`` robot edges.
 
 * ``pose: (3,)`` ``[x, y, th]``; ``points: (N, 2)`` with ``mask: (N,)``; optional
   ``velocities: (N, 2)`` (world, m/s), ``point_weights: (N,)``, ``step_index: (N,)`` int
-  (``-1``: the point constrains every horizon step; ``j in 1..T``: only step ``j``).
+  (``-1``: the point constrains every horizon step; ``j in 1..T``: only step ``j``; ``0``: only
+  the current pose, i.e. the clearance/escape check of ``t = 0``, no NRMP step -- the current
+  position of a moving obstacle whose future positions come as separate points).
 * Nominal trajectory ``s_bar: (T+1, 3)``, ``u_bar: (T, 2)``; reference ``s_ref: (T+1, 3)``,
   ``v_ref: (T,)``.
 
@@ -555,7 +557,8 @@ def step(
       points: ``(N, 2)`` world obstacle points; mask: ``(N,)`` bool, False = padding.
       velocities: optional ``(N, 2)`` point velocities (world, m/s).
       point_weights: optional ``(N,)`` multipliers of each point's NRMP penalty (default 1).
-      step_index: optional ``(N,)`` int: ``-1`` every horizon step, ``j`` only step ``j``.
+      step_index: optional ``(N,)`` int: ``-1`` every horizon step, ``j`` only step ``j``
+        (``0``: the current pose only).
     """
     T, dt = cfg.receding, cfg.step_time
     ncfg = cfg.nrmp_config
@@ -619,11 +622,8 @@ def step(
 
     t_idx = jnp.arange(T + 1, dtype=jnp.int32)
     world = pts[None] + (t_idx.astype(dtype) * dt)[:, None, None] * vel[None]  # (T+1, N_d, 2)
-    # Which point constrains which step (t = 0 is the current pose: current points only).
-    step_valid = d_valid[None, :] & (
-        ((sidx[None, :] == -1) & (t_idx[:, None] >= 0)) | (sidx[None, :] == t_idx[:, None])
-    )
-    step_valid = step_valid.at[0].set(d_valid & (sidx == -1))
+    # Which point constrains which step: -1 every step, j only step j (0: the current pose only).
+    step_valid = d_valid[None, :] & ((sidx[None, :] == -1) | (sidx[None, :] == t_idx[:, None]))
     d_max_full = params.weights.d_max
     d_max = d_max_full + relax * (jnp.minimum(cfg.stall_d_max, d_max_full) - d_max_full)
     q_s = params.weights.q_s * (1.0 + relax * (cfg.stall_q_gain - 1.0))
@@ -896,7 +896,7 @@ class Planner:
           pose: ``(3,)`` world pose.
           points: ``(N, 2)`` world points (``None`` or empty: none); non-finite rows are dropped.
           velocities: optional ``(N, 2)``; point_weights: optional ``(N,)``; step_index:
-            optional ``(N,)`` ints in ``{-1, 1..T}``.
+            optional ``(N,)`` ints in ``{-1, 0..T}`` (``0``: the current pose only).
 
         Raises:
           ValueError: no path, non-finite pose, wrong shapes, bad step indices.
@@ -920,8 +920,8 @@ class Planner:
         if sidx.size and not np.all(np.equal(np.mod(sidx, 1), 0)):
             raise ValueError("step_index must hold integers")
         sidx = sidx.astype(np.int64)
-        if np.any((sidx < -1) | (sidx == 0) | (sidx > cfg.receding)):
-            raise ValueError(f"step_index values must be -1 or in 1..{cfg.receding}")
+        if np.any((sidx < -1) | (sidx > cfg.receding)):
+            raise ValueError(f"step_index values must be -1 or in 0..{cfg.receding}")
         if np.any(pw[np.isfinite(pw)] < 0):
             raise ValueError("point_weights must be >= 0")
         keep = np.all(np.isfinite(pts), axis=1) & np.all(np.isfinite(vel), axis=1) & np.isfinite(pw)

@@ -62,12 +62,52 @@ def test_time_indexed_steps_and_horizon_cut():
     src, sidx, pts = mf.source[m], mf.step_index[m], mf.points[m]
     virt = src == 2
     assert set(np.unique(sidx[virt])) == set(range(1, 11))  # steps beyond the horizon dropped
-    assert np.all(sidx[~virt] == -1)
+    # current points of the moving obstacle (prediction sources) constrain the current pose only
+    # (step 0), the static blob every step
+    cur = src == 0
+    moving_cur = cur & (pts[:, 1] > 0.0)
+    assert moving_cur.any() and np.all(sidx[moving_cur] == 0)
+    assert np.all(sidx[cur & (pts[:, 1] < -1.0)] == -1)
     # the constant-velocity point of step j sits j*dt*v ahead of its source: x advances by ~0.1 j
     srcx = per.points[per.mask & (np.linalg.norm(per.velocities, axis=1) > 0.3)][:, 0]
     for j in (1, 5, 10):
         xs = pts[virt & (sidx == j)][:, 0]
         np.testing.assert_allclose(xs.mean(), srcx.mean() + 0.1 * j, atol=0.08)
+
+
+def test_planner_step_index_zero_constrains_only_the_current_pose():
+    """Planner convention used by ``time_indexed``: step index 0 = the clearance at the current
+    pose, no NRMP step (the plan equals the plan without the points)."""
+    from mfneupan_jax import planner as pl
+    from mfneupan_jax.dune import load_dune
+
+    cfg = pl.PlannerConfig()
+    params = pl.PlannerParams(pl.PlannerWeights(), load_dune()[0])
+    path = pl.make_path(cfg, [[0, 0, 0], [10, 0, 0]])
+    state = pl.init_state(cfg, path, jnp.zeros(3))
+    m = cfg.max_input_points
+    P = np.zeros((m, 2), np.float32)
+    P[:5] = [[3.0, y] for y in (-0.4, -0.2, 0.0, 0.2, 0.4)]
+    mask = np.arange(m) < 5
+
+    def run(sidx, msk=mask):
+        S = np.full((m,), -1, np.int32)
+        S[:5] = sidx
+        return pl.step_jit(params, cfg, state, jnp.zeros(3), P, msk, np.zeros((m, 2), np.float32),
+                           np.ones((m,), np.float32), S)
+
+    now, every, empty = run(0), run(-1), run(-1, np.zeros(m, bool))
+    assert np.isfinite(float(now.min_distance))  # seen at the current pose
+    np.testing.assert_allclose(float(now.min_distance), float(every.min_distance), rtol=1e-5)
+    assert np.isinf(float(empty.min_distance))
+    np.testing.assert_allclose(np.asarray(now.opt_controls), np.asarray(empty.opt_controls), atol=1e-5)
+    assert not np.allclose(np.asarray(every.opt_controls), np.asarray(empty.opt_controls), atol=1e-3)
+    planner = pl.Planner(cfg)
+    planner.set_path(np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]]))
+    planner.reset([0.0, 0.0, 0.0])
+    planner.step([0, 0, 0], [[3.0, 0.0]], step_index=[0])  # accepted
+    with pytest.raises(ValueError, match="step_index"):
+        planner.step([0, 0, 0], [[3.0, 0.0]], step_index=[-2])
 
 
 def test_set_is_capped_to_the_nearest_points():
