@@ -12,5 +12,5 @@ repeats: 300         # timed calls per measurement (after warm-up)
 warmup: 20
 batches: [1, 64, 512]
 batch_repeats: 10    # timed calls per throughput batch size
-perception: true     # also time perception + prediction (scan and 3-D cloud)
+time_perception: true  # also time perception + prediction (scan and 3-D cloud)
 train_dune: true     # also train DUNE with train/dune and report time and accuracy

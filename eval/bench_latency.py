@@ -1,7 +1,7 @@
 """Latency and throughput benchmark of the planner (not a test): writes JSON and prints a table.
 
     python eval/bench_latency.py out=results/bench.json
-    python eval/bench_latency.py train_dune=false perception=false   # planner numbers only
+    python eval/bench_latency.py train_dune=false time_perception=false   # planner numbers only
 
 Measured after warm-up with XLA and BLAS on one CPU thread (set below before jax is imported;
 an explicit environment setting wins):
@@ -233,7 +233,7 @@ def main(cfg: DictConfig) -> dict:
     planner = planner_lib.Planner.from_dict(raw["planner"], raw["robot"], checkpoint=raw["checkpoint"])
     res = bench_planner(planner, raw["num_points"], raw["repeats"], raw["warmup"])
     res["throughput"] = bench_throughput(planner, raw["num_points"], raw["batches"], raw["batch_repeats"])
-    if raw["perception"]:
+    if raw["time_perception"]:
         res.update(bench_perception(raw))
     res["dune_train"] = bench_dune_train(raw) if raw["train_dune"] else None
     res["settings"] = {
