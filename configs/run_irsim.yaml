@@ -7,6 +7,10 @@
 defaults:
   - planner: neupan
   - robot: diff
+  # planner=mfneupan's prediction mode (gmm | gmm_real | constant_velocity | none), also written
+  # here at the top level; configs/planner/mfneupan.yaml loads this choice into planner.prediction
+  # (listed after planner: Hydra resolves the defaults list from the end)
+  - prediction: none
   - _self_
 
 world: corridor

@@ -193,3 +193,29 @@ def test_mfneupan_closed_loop_passes_a_moving_obstacle():
     assert np.linalg.norm(pose[:2] - [16.0, 0.0]) < 0.5
     assert min_gap > 0.8  # never closer than the robot's half length
     assert diag["counters"]["n_tracks"] >= 0
+
+
+@pytest.mark.parametrize("mode", ["gmm", "gmm_real", "constant_velocity", "none"])
+def test_run_irsim_prediction_override_composes(mode):
+    """``planner=mfneupan prediction=<mode>`` (the issue's form) selects planner.prediction; the
+    nested form still works and planner=neupan gets no prediction key."""
+    import pathlib
+
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    configs = pathlib.Path(__file__).resolve().parents[1] / "configs"
+
+    def cfg(*overrides):
+        with initialize_config_dir(config_dir=str(configs), version_base=None):
+            return OmegaConf.to_container(compose("run_irsim", list(overrides)), resolve=True)
+
+    expect = {"gmm_real": "gmm"}.get(mode, mode)
+    c = cfg("planner=mfneupan", f"prediction={mode}")
+    assert c["planner"]["prediction"]["mode"] == expect
+    if mode == "gmm_real":
+        assert c["planner"]["prediction"]["means"] == [0.0, 0.05, 0.1]
+    nested = cfg("planner=mfneupan", f"prediction@planner.prediction={mode}")
+    assert nested["planner"]["prediction"]["mode"] == expect
+    assert cfg("planner=mfneupan")["planner"]["prediction"]["mode"] == "none"  # the default
+    assert "prediction" not in cfg("planner=neupan", f"prediction={mode}")["planner"]

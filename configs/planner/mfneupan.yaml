@@ -1,7 +1,8 @@
 # MfNeuPAN: perception + prediction + the core planner (planner/neupan's settings), from raw
 # points only. Groups nested under the planner:
-#   python eval/run_irsim.py planner=mfneupan prediction@planner.prediction=gmm
-#   python eval/run_irsim.py planner=mfneupan prediction@planner.prediction=gmm planner.multiframe.mode=time_indexed
+#   python eval/run_irsim.py planner=mfneupan prediction=gmm|gmm_real|constant_velocity|none
+#   python eval/run_irsim.py planner=mfneupan prediction=gmm planner.multiframe.mode=time_indexed
+# (run_irsim.yaml's top-level prediction choice; elsewhere prediction@planner.prediction=gmm)
 # Defaults chosen from IR-SIM runs (seeds 0-9, reference routes, successes / collisions):
 #   estimated velocities into the planner (planner_velocities), no virtual points:
 #     dyna_obs 9/1, dyna_non_obs 9/1
@@ -11,7 +12,7 @@
 defaults:
   - neupan
   - /perception@perception: default
-  - /prediction@prediction: none
+  - /prediction@prediction: ${oc.select:prediction,none}  # the top-level prediction choice (none without one)
   - _self_
 seed: 0                   # prediction key
 multiframe:               # mfneupan_jax.multiframe.MultiFrameConfig
