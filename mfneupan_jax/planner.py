@@ -83,8 +83,8 @@ offset nearest the previous one (ties: more clearance), else the previous one. O
 blocked the offset is held until the progress passes the arc length of the farthest reference
 state at that time (``offset_hold``): the lidar sees only the front, so the blocking obstacle
 can leave the view before it is passed. When not stalled the offset is kept until the progress
-passes ``offset_hold``, then dropped. No offset in the final approach. While stalled or detouring,
-the reference headings get the line-of-sight correction ``atan2(-e, los_lookahead)`` (``e`` the
+passes ``offset_hold``, then dropped. No offset in the final approach. While stalled (not merely
+detouring: that made the robot worse among movers), the reference headings get the line-of-sight correction ``atan2(-e, los_lookahead)`` (``e`` the
 robot's signed lateral error to the shifted reference line at ``k = 0``): linearized at rest the
 unicycle cannot move sideways, so a lateral error alone gives NRMP no reason to turn.
 """
@@ -604,7 +604,7 @@ def step(
     s_ref = _shift_reference(ref.s_ref, offset)
     # Line-of-sight headings: at rest the linearized unicycle cannot move sideways, so a lateral
     # error alone gives NRMP no reason to turn; aim the reference headings back at the line.
-    los = ((stall >= period) | (offset != 0.0)) & (ref.remaining > cfg.approach_radius)
+    los = (stall >= period) & (ref.remaining > cfg.approach_radius)
     th0 = s_ref[0, 2]
     lat = jnp.dot(pose[:2] - s_ref[0, :2], jnp.stack([-jnp.sin(th0), jnp.cos(th0)]))
     turn = jnp.where(los, jnp.arctan2(-lat, cfg.los_lookahead), 0.0)
