@@ -7,8 +7,8 @@ World frame throughout. From one :func:`mfneupan_jax.perception.perceive` frame:
 :func:`mfneupan_jax.prediction.predict` on the ``S = max_sources`` moving current points nearest
 the robot: virtual points ``(S, N, 2)`` for steps ``j = 1..N``.
 
-Multi-frame set (:func:`assemble`), ``P = max_points`` entries padded with a mask, the ``P``
-candidates nearest the robot:
+Multi-frame set (:func:`assemble`), ``P = max_points`` entries padded with a mask: the current
+points first (nearest first), then the history and virtual candidates nearest the robot:
 
 * ``weights``: ``w = 1 + weight_beta ||v||`` for moving points (speed above the prediction
   threshold), ``1`` for static ones; virtual points of step ``j`` get ``w weight_decay^j``.
@@ -167,7 +167,10 @@ def assemble(cfg: MultiFrameConfig, qcfg: PredictionConfig, per: PerceptionOutpu
     rel = pts - pose[None, :2]
     d2 = jnp.sum(rel * rel, axis=-1)
     P = min(cfg.max_points, pts.shape[0])
-    top, sel = lax.top_k(jnp.where(msk, -d2, -jnp.inf), P)
+    # current points first (nearest first), then history and virtual points by distance: virtual
+    # points of obstacles coming closer must not crowd the measured ones out of the set
+    rank = jnp.where(src == 0, -d2 + 1e6, -d2)
+    top, sel = lax.top_k(jnp.where(msk, rank, -jnp.inf), P)
     m = jnp.isfinite(top)
     keep = lambda a, fill: jnp.where(m.reshape(m.shape + (1,) * (a.ndim - 1)), a[sel], fill)  # noqa: E731
     out = MultiFrameSet(

@@ -110,14 +110,16 @@ def test_planner_step_index_zero_constrains_only_the_current_pose():
         planner.step([0, 0, 0], [[3.0, 0.0]], step_index=[-2])
 
 
-def test_set_is_capped_to_the_nearest_points():
+def test_set_is_capped_to_the_current_then_nearest_points():
     mcfg = MF.MultiFrameConfig(max_points=30)
     mf, per, _ = _run(mcfg)
     assert mf.mask.sum() == 30 and int(mf.num_candidates) > 30
     full, _, _ = _run(MF.MultiFrameConfig(max_points=400))  # same seeds: all candidates
-    d_all = np.sort(np.linalg.norm(full.points[full.mask], axis=1))
-    d = np.sort(np.linalg.norm(mf.points[mf.mask], axis=1))
-    np.testing.assert_allclose(d, d_all[:30], rtol=1e-6)  # exactly the nearest survive
+    n_cur = int(per.mask.sum())
+    assert 0 < n_cur < 30 and int((mf.source[mf.mask] == 0).sum()) == n_cur  # all measured kept
+    others = lambda s: np.sort(np.linalg.norm(s.points[s.mask & (s.source != 0)], axis=1))  # noqa: E731
+    # the remaining slots: exactly the nearest history / virtual candidates
+    np.testing.assert_allclose(others(mf), others(full)[: 30 - n_cur], rtol=1e-6)
 
 
 def test_prediction_none_gives_no_virtual_points():
