@@ -45,7 +45,9 @@ Method
    constant under differentiation (``stop_gradient``), which leaves the fixed point unchanged.
 4. OSQP-style *polishing*: from the active set the ADMM iterate suggests (box rows outside their
    bounds, hinge rows in their quadratic branch), solve the equality-constrained KKT system
-   (regularized, iteratively refined) for a few primal-dual active-set rounds; accept it only if
+   (regularized, iteratively refined) for a few primal-dual active-set rounds; active ``u`` box
+   rows that active rate rows already imply (``v_0 = v_max = v_prev + a_max dt``) are dropped
+   first, so the system is nonsingular (:func:`_independent_box_rows`); accept it only if
    it is feasible, its multipliers have the right signs and the hinge set is consistent
    (``stats.polished``), else keep the ADMM iterate. Gradients then flow through that KKT solve.
 
@@ -397,6 +399,29 @@ def _prox(v, lo, hi, c, b, rho, is_hinge):
 
 
 
+def _independent_box_rows(act_box, act_rate):
+    """Drops active ``u`` box rows that the active rate rows already imply (polishing).
+
+    ``act_box``, ``act_rate``: ``(T, 2)`` active flags of the rows ``u_k`` and ``u_k - u_{k-1}``
+    (``u_{-1} = u_prev``, a constant). Per control channel the active rows are edges of a graph
+    on ``{ground, u_0, .., u_{T-1}}`` (a box row links ``u_k`` to ground, a rate row links ``u_k``
+    to ``u_{k-1}``, the first one to ground); they are linearly dependent exactly where that
+    graph has a cycle, e.g. ``v_0 = v_max`` and ``v_0 - v_prev = a_max dt`` both active. Within
+    each run of ``u`` linked by active rate rows only the first ground link is kept: a box row
+    ``k`` is dropped iff rate row ``k`` is active and ``u_{k-1}`` is already determined.
+    Returns the ``(T, 2)`` mask of box rows to keep.
+    """
+    T = act_box.shape[0]
+    # gaps[k] = number of inactive rate rows among 0..k; rate rows j+1..k all active iff
+    # gaps[j] == gaps[k], rate rows 0..k all active (u_k tied to u_prev) iff gaps[k] == 0.
+    gaps = jnp.cumsum((~act_rate).astype(jnp.int32), axis=0)
+    tril = jnp.asarray(np.tril(np.ones((T, T), bool)))[:, :, None]  # [k, j]: j <= k
+    linked = tril & act_box[None, :, :] & (gaps[None, :, :] == gaps[:, None, :])
+    determined = jnp.any(linked, axis=1) | (gaps == 0)  # (T, 2)
+    det_prev = jnp.concatenate([jnp.ones((1, 2), bool), determined[:-1]], axis=0)
+    return act_box & ~(act_rate & det_prev)
+
+
 def _polish(cfg: NRMPConfig, P, q, A, lo, hi, c, b, up, low, act_h, n_box):
     """OSQP-style solution polishing with primal-dual active-set rounds (scaled space).
 
@@ -415,8 +440,15 @@ def _polish(cfg: NRMPConfig, P, q, A, lo, hi, c, b, up, low, act_h, n_box):
     delta = jnp.asarray(cfg.polish_delta, dtype)
     eye_n = jnp.eye(n, dtype=dtype)
 
+    T = cfg.horizon
+
     def kkt_solve(up, low, act_h):
         act = up | low
+        # Linearly independent active set (a singular KKT matrix otherwise): the dropped rows
+        # hold with equality through the kept ones, their multipliers are 0.
+        keep = _independent_box_rows(act[: 2 * T].reshape(T, 2), act[2 * T : 4 * T].reshape(T, 2))
+        act = act.at[: 2 * T].set(keep.reshape(-1))
+        up, low = up & act, low & act
         actf = act.astype(dtype)
         ch = c_h * act_h.astype(dtype)
         H = P + Ah.T @ (ch[:, None] * Ah)

@@ -370,3 +370,40 @@ def test_gradients_match_finite_differences_float64():
             np.testing.assert_allclose(float(gw.q_s[j]), float(fd), rtol=1e-4, atol=1e-6, err_msg=f"q_s[{j}]")
             fd = (f(w0, pb.s0 + e) - f(w0, pb.s0 - e)) / (2 * h)
             np.testing.assert_allclose(float(gs0[j]), float(fd), rtol=1e-4, atol=1e-6, err_msg=f"s0[{j}]")
+
+
+def test_polish_active_set_is_linearly_independent():
+    """Box and rate rows pinning the same control (e.g. v_0 = v_max = v_prev + a_max dt) are
+    deduplicated: the kept active rows have full rank and span the same affine set."""
+    T = 6
+    rng = np.random.default_rng(17)
+    I = np.eye(2 * T)
+    rate = I - np.eye(2 * T, k=-2)
+    for _ in range(200):
+        box = rng.random((T, 2)) < 0.4
+        rt = rng.random((T, 2)) < 0.5
+        keep = np.asarray(nrmp._independent_box_rows(jnp.asarray(box), jnp.asarray(rt)))
+        assert not np.any(keep & ~box)
+        rows_all = np.concatenate([I[box.reshape(-1)], rate[rt.reshape(-1)]])
+        rows_kept = np.concatenate([I[keep.reshape(-1)], rate[rt.reshape(-1)]])
+        r = np.linalg.matrix_rank(rows_all) if len(rows_all) else 0
+        assert len(rows_kept) == r  # independent
+        if r:
+            assert np.linalg.matrix_rank(rows_kept) == r  # same span
+
+
+def test_polish_succeeds_on_degenerate_accel_instances():
+    """Speed and rate bounds active on the same control: polishing still gives the optimum."""
+    rng = np.random.default_rng(4242)
+    pbs = []
+    for _ in range(6):
+        pb = make_instance(rng, CFG, "speed")  # v_ref = 12 > v_max: v saturates
+        v_prev = CFG.u_max[0] - CFG.a_max[0] * CFG.dt
+        pbs.append(pb._replace(u_prev=np.array([v_prev, pb.u_prev[1]])))
+    sol = jax.jit(jax.vmap(lambda p: nrmp.solve(CFG, WEIGHTS, p)))(stack(pbs))
+    for i, pb in enumerate(pbs):
+        val, s, u, d = cvxpy_solve(CFG, WEIGHTS, pb)
+        assert np.isclose(u[0, 0], CFG.u_max[0], atol=1e-5)  # both rows pin v_0
+        assert bool(sol.stats.polished[i])
+        assert abs(float(sol.stats.objective[i]) - val) <= 1e-3 * max(abs(val), 1.0)
+        assert np.max(np.abs(np.asarray(sol.u[i]) - u)) <= 1e-2
