@@ -393,17 +393,15 @@ def test_polish_active_set_is_linearly_independent():
 
 
 def test_polish_succeeds_on_degenerate_accel_instances():
-    """Speed and rate bounds active on the same control: polishing still gives the optimum."""
+    """From rest towards a fast reference, rate rows chain through box-active controls (dependent
+    active rows): polishing must still succeed and give the optimum (without the deduplication,
+    about half of these instances fell back to the ADMM iterate)."""
     rng = np.random.default_rng(4242)
-    pbs = []
-    for _ in range(6):
-        pb = make_instance(rng, CFG, "speed")  # v_ref = 12 > v_max: v saturates
-        v_prev = CFG.u_max[0] - CFG.a_max[0] * CFG.dt
-        pbs.append(pb._replace(u_prev=np.array([v_prev, pb.u_prev[1]])))
+    pbs = [make_instance(rng, CFG, "accel") for _ in range(8)]
     sol = jax.jit(jax.vmap(lambda p: nrmp.solve(CFG, WEIGHTS, p)))(stack(pbs))
     for i, pb in enumerate(pbs):
         val, s, u, d = cvxpy_solve(CFG, WEIGHTS, pb)
-        assert np.isclose(u[0, 0], CFG.u_max[0], atol=1e-5)  # both rows pin v_0
-        assert bool(sol.stats.polished[i])
+        assert binding(CFG, WEIGHTS, pb, u, d, s)["accel"]
+        assert bool(sol.stats.polished[i]), i
         assert abs(float(sol.stats.objective[i]) - val) <= 1e-3 * max(abs(val), 1.0)
         assert np.max(np.abs(np.asarray(sol.u[i]) - u)) <= 1e-2
