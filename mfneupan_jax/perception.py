@@ -169,7 +169,7 @@ class PerceptionConfig:
     fov_half_angle: float = math.pi / 2
     fov_range: float = 10.0
     prune_history_in_fov: bool = True
-    icp_iterations: int = 3
+    icp_iterations: int = 1
     icp_trim: float = 0.3
     icp_min_points: int = 3
     icp_velocity_noise: float = 0.3

@@ -335,7 +335,7 @@ def test_registration_velocity_is_robust_to_the_viewpoint(obstacle_velocity):
     its centroid moves although the circle does not (or moves differently)."""
     v_obs = np.asarray(obstacle_velocity)
     errs = {}
-    for icp in (0, 3):
+    for icp in (0, 1, 3):
         cfg = P.PerceptionConfig(icp_iterations=icp, static_speed=0.0)
         state = P.init_state(cfg)
         e = []
@@ -349,5 +349,6 @@ def test_registration_velocity_is_robust_to_the_viewpoint(obstacle_velocity):
                 e.append(np.linalg.norm(v.mean(0) - v_obs))
         errs[icp] = float(np.mean(e))
     print(errs)
-    assert errs[3] < 0.25
-    assert errs[3] < 0.6 * errs[0]
+    for icp in (1, 3):  # one iteration (the default) is nearly as good as three
+        assert errs[icp] < 0.25
+        assert errs[icp] < 0.6 * errs[0]

@@ -29,7 +29,7 @@ max_speed: 5.0
 fov_half_angle: 1.5707963  # 180-degree lidar
 fov_range: 10.0
 prune_history_in_fov: true
-icp_iterations: 3         # registration velocity measurement (0 = centroid only)
+icp_iterations: 1         # registration velocity measurement (0 = centroid only); 1 fits the 1 ms budget
 icp_trim: 0.3
 icp_min_points: 3
 icp_velocity_noise: 0.3
