@@ -1,11 +1,13 @@
 # Closed loop in IR-SIM:
 #   python eval/run_irsim.py world=PATH_OR_NAME planner=neupan episodes=10 max_steps=1000 out=FILE.json
+# Without arguments (the README's quick start): the multi-frame planner in the built-in dynamic
+# world, 3 episodes.
 # world: a path to an IR-SIM YAML or the name of a shipped world in configs/worlds/
 #        (corridor, random_static, random_dynamic, small).
 # route: optional YAML with ipath.waypoints / ipath.curve_style (the reference_planner.yaml
 #        format); the robot follows start -> waypoints. Without it: start -> the world's goal.
 defaults:
-  - planner: neupan
+  - planner: mfneupan
   - robot: diff
   # planner=mfneupan's prediction mode (gmm | gmm_real | constant_velocity | none), also written
   # here at the top level; configs/planner/mfneupan.yaml loads this choice into planner.prediction
@@ -13,9 +15,9 @@ defaults:
   - prediction: none
   - _self_
 
-world: corridor
+world: random_dynamic
 route: null
-episodes: 10
+episodes: 3
 seed_start: 0          # seeds seed_start .. seed_start + episodes - 1
 max_steps: 1000
 arrive_threshold: 0.1  # success radius around the route end (m), the reference's

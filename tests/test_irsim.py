@@ -338,7 +338,7 @@ def test_short_episode_real_planner_and_gtvel_config():
     from hydra import compose, initialize_config_dir
 
     with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base=None):
-        base = compose(config_name="run_irsim", overrides=["world=small"])
+        base = compose(config_name="run_irsim", overrides=["world=small", "planner=neupan"])
         gt = compose(config_name="run_irsim", overrides=["planner=neupan_gtvel"])
     from omegaconf import OmegaConf
 
