@@ -3,12 +3,14 @@
 #   python eval/run_irsim.py planner=mfneupan prediction=gmm|gmm_real|constant_velocity|none
 #   python eval/run_irsim.py planner=mfneupan prediction=gmm planner.multiframe.mode=time_indexed
 # (run_irsim.yaml's top-level prediction choice; elsewhere prediction@planner.prediction=gmm)
-# Defaults chosen from IR-SIM runs (seeds 0-9, reference routes, successes / collisions):
-#   estimated velocities into the planner (planner_velocities), no virtual points:
-#     dyna_obs 9/1, dyna_non_obs 9/1
-#   GMM union virtual points, no planner velocities: dyna_obs 9/1, dyna_non_obs 7/3
-#   GMM time_indexed, no planner velocities:                        dyna_non_obs 7/3
-#   GMM union + planner velocities: dyna_non_obs 5/5; GMM time_indexed + planner velocities: 6/3
+# Defaults chosen from IR-SIM runs (ir-sim 2.12.0, seeds 0-9, reference routes, planner at
+# a89126c..ab000b8, icp_iterations=1; success/collision/timeout; results/h/):
+#   prediction=none + planner_velocities (default):   dyna_obs 9/1/0   dyna_non_obs 8/2/0
+#   prediction=gmm, mode=union (the paper):            dyna_obs 9/1/0   dyna_non_obs 6/4/0
+#   prediction=gmm, mode=time_indexed:                 dyna_obs 7/3/0   dyna_non_obs 7/3/0
+#   prediction=constant_velocity, mode=time_indexed:   dyna_obs 7/3/0   dyna_non_obs 5/5/0
+#   planner=neupan (single frame):                     dyna_obs 6/3/1   dyna_non_obs 3/7/0
+# time_indexed: prediction sources get step index 0 (current pose only), virtual point j step j.
 defaults:
   - neupan
   - /perception@perception: default
