@@ -7,8 +7,9 @@ Measured after warm-up with XLA and BLAS on one CPU thread (set below before jax
 an explicit environment setting wins):
   planner_step_ms    one ``Planner.step`` call (numpy in, action out) with ``num_points`` obstacle points
   pure_step_ms       the jitted pure ``planner.step`` alone (no Python padding/validation)
-  dune_forward_ms    DUNE on the (T+1, dune_max_num, 2) batch the planner evaluates per PAN iteration
-  nrmp_solve_ms      one NRMP solve at the planner's sizes
+  dune_forward_ms    median ms of DUNE on the (T+1, dune_max_num, 2) batch of one PAN iteration
+                     (``dune_forward_ms_stats``: median, p95)
+  nrmp_solve_ms      median ms of one NRMP solve at the planner's sizes (``nrmp_solve_ms_stats``)
   compile_s          jit lowering + compilation of the planner step
   throughput         vmapped steps per second at each batch size
   dune_train         training time and validation accuracy of DUNE with configs/train/dune.yaml
@@ -123,8 +124,10 @@ def bench_planner(planner: planner_lib.Planner, num_points: int, repeats: int, w
     return {
         "planner_step_ms": step_ms,
         "pure_step_ms": pure_ms,
-        "dune_forward_ms": dune_ms,
-        "nrmp_solve_ms": nrmp_ms,
+        "dune_forward_ms": dune_ms["median"],
+        "dune_forward_ms_stats": dune_ms,
+        "nrmp_solve_ms": nrmp_ms["median"],
+        "nrmp_solve_ms_stats": nrmp_ms,
         "nrmp_primal_residual": float(sol.stats.primal_residual),
         "compile_s": compile_s,
     }
@@ -207,8 +210,8 @@ def bench_perception(raw: dict) -> dict:
 def _table(res: dict) -> str:
     rows = [("planner step (Planner.step)", res["planner_step_ms"]),
             ("planner step (pure, jitted)", res["pure_step_ms"]),
-            ("DUNE forward", res["dune_forward_ms"]),
-            ("NRMP solve", res["nrmp_solve_ms"])]
+            ("DUNE forward", res["dune_forward_ms_stats"]),
+            ("NRMP solve", res["nrmp_solve_ms_stats"])]
     for k in ("perception_ms", "perception_3d_ms"):
         if k in res:
             rows.append((k.replace("_ms", "").replace("_", " "), res[k]))
