@@ -118,7 +118,7 @@ def bench_planner(planner: planner_lib.Planner, num_points: int, repeats: int, w
     ncfg = cfg.nrmp_config
     problem = nrmp_problem(planner, pose, pts)
     solve = jax.jit(nrmp_lib.solve, static_argnums=(0,))
-    w = planner.params.weights.nrmp()
+    w = planner.params.weights
     nrmp_ms = _time(lambda: solve(ncfg, w, problem).u, repeats, warmup)
     sol = solve(ncfg, w, problem)
     return {

@@ -263,22 +263,8 @@ class PlannerConfig:
         )
 
 
-class PlannerWeights(NamedTuple):
-    """Differentiable NRMP weights (a pytree)."""
-
-    q_s: jax.Array | float = 0.4
-    p_u: jax.Array | float = 0.4
-    eta: jax.Array | float = 15.0
-    d_max: jax.Array | float = 1.0
-    d_min: jax.Array | float = 0.1
-    rho_1: jax.Array | float = 400.0
-    bk: jax.Array | float = 0.1
-
-    def nrmp(self) -> nrmp_lib.NRMPWeights:
-        return nrmp_lib.NRMPWeights(
-            q_s=self.q_s, p_u=self.p_u, eta=self.eta, rho_1=self.rho_1,
-            d_min=self.d_min, d_max=self.d_max, bk=self.bk,
-        )
+PlannerWeights = nrmp_lib.NRMPWeights
+"""The planner's differentiable weights are exactly NRMP's (one pytree, one set of defaults)."""
 
 
 class PlannerParams(NamedTuple):
@@ -627,7 +613,7 @@ def step(
     d_max_full = params.weights.d_max
     d_max = d_max_full + relax * (jnp.minimum(cfg.stall_d_max, d_max_full) - d_max_full)
     q_s = params.weights.q_s * (1.0 + relax * (cfg.stall_q_gain - 1.0))
-    weights = params.weights._replace(d_max=d_max, q_s=q_s).nrmp()
+    weights = params.weights._replace(d_max=d_max, q_s=q_s)
 
     def features(s_bar):
         q = _to_robot_frame(world, s_bar)
