@@ -63,6 +63,7 @@ __all__ = [
     "DEFAULT_CHECKPOINT",
     "init_dune",
     "dune_mu",
+    "polygon_clearance",
     "dune_distance",
     "dual_labels",
     "sample_points",
@@ -290,6 +291,51 @@ def dune_distance(params: DuneParams, points) -> jax.Array:
     return jnp.sum(mu * margins, axis=-1)
 
 
+def _dual_candidates(points, G, h):
+    """Values of the closed-form dual candidates of :func:`dual_labels` for ``points: (..., 2)``.
+
+    Returns ``edge_val = G p - h: (..., E)``, ``vert_val: (..., E)`` (``||p - v_j||`` where
+    ``(p - v_j) / ||p - v_j||`` is a non-negative combination ``a G_{j-1} + b G_j``, else
+    ``-inf``) and the coefficients ``a, b: (..., E)``.
+    """
+    G_prev = jnp.roll(G, 1, axis=0)
+    h_prev = jnp.roll(h, 1)
+    # Vertex j = intersection of edge lines j-1 and j: solve [G_{j-1}; G_j] v = [h_{j-1}; h_j].
+    det = G_prev[:, 0] * G[:, 1] - G_prev[:, 1] * G[:, 0]  # > 0 for a convex CCW polygon
+    vx = (h_prev * G[:, 1] - G_prev[:, 1] * h) / det
+    vy = (G_prev[:, 0] * h - h_prev * G[:, 0]) / det
+    verts = jnp.stack([vx, vy], axis=-1)  # (E, 2)
+    lead = (1,) * (points.ndim - 1)
+    row = lambda x: x.reshape(lead + x.shape)  # noqa: E731  explicit broadcast over the batch
+
+    edge_val = points @ G.T - row(h)  # (..., E)
+
+    diff = points[..., None, :] - row(verts)  # (..., E, 2)
+    r = jnp.linalg.norm(diff, axis=-1)  # (..., E)
+    u = diff / jnp.maximum(r, 1e-12)[..., None]
+    # u = a G_{j-1} + b G_j  (Cramer's rule on the 2x2 system with columns G_{j-1}, G_j).
+    a = (u[..., 0] * row(G[:, 1]) - u[..., 1] * row(G[:, 0])) / row(det)
+    b = (row(G_prev[:, 0]) * u[..., 1] - row(G_prev[:, 1]) * u[..., 0]) / row(det)
+    vert_ok = (a >= 0) & (b >= 0) & (r > 0)
+    vert_val = jnp.where(vert_ok, r, -jnp.inf)
+    return edge_val, vert_val, a, b
+
+
+def polygon_clearance(points, G, h) -> jax.Array:
+    """Exact signed clearance of robot-frame ``points: (..., 2)`` to the polygon ``G p <= h``.
+
+    The Euclidean distance outside the polygon and ``max_k (G_k p - h_k)`` (minus the depth to
+    the nearest edge line) inside: the optimum of :func:`dual_labels` without its ``mu = 0``
+    candidate. Cheap (``O(E)`` per point, no network): the planner ranks points with it before
+    running DUNE on the nearest ones.
+    """
+    points = jnp.asarray(points)
+    G = jnp.asarray(G, points.dtype)
+    h = jnp.asarray(h, points.dtype)
+    edge_val, vert_val, _, _ = _dual_candidates(points, G, h)
+    return jnp.maximum(jnp.max(edge_val, axis=-1), jnp.max(vert_val, axis=-1))
+
+
 def dual_labels(points, G, h) -> tuple[jax.Array, jax.Array]:
     """Exact dual solution for a batch of points, in closed form (jittable).
 
@@ -308,25 +354,7 @@ def dual_labels(points, G, h) -> tuple[jax.Array, jax.Array]:
     G = jnp.asarray(G, points.dtype)
     h = jnp.asarray(h, points.dtype)
     N, E = points.shape[0], G.shape[0]
-    G_prev = jnp.roll(G, 1, axis=0)
-    h_prev = jnp.roll(h, 1)
-    # Vertex j = intersection of edge lines j-1 and j: solve [G_{j-1}; G_j] v = [h_{j-1}; h_j].
-    det = G_prev[:, 0] * G[:, 1] - G_prev[:, 1] * G[:, 0]  # > 0 for a convex CCW polygon
-    vx = (h_prev * G[:, 1] - G_prev[:, 1] * h) / det
-    vy = (G_prev[:, 0] * h - h_prev * G[:, 0]) / det
-    verts = jnp.stack([vx, vy], axis=-1)  # (E, 2)
-
-    edge_val = points @ G.T - h[None, :]  # (N, E)
-
-    diff = points[:, None, :] - verts[None, :, :]  # (N, E, 2)
-    r = jnp.linalg.norm(diff, axis=-1)  # (N, E)
-    u = diff / jnp.maximum(r, 1e-12)[..., None]
-    # u = a G_{j-1} + b G_j  (Cramer's rule on the 2x2 system with columns G_{j-1}, G_j).
-    a = (u[..., 0] * G[None, :, 1] - u[..., 1] * G[None, :, 0]) / det[None, :]
-    b = (G_prev[None, :, 0] * u[..., 1] - G_prev[None, :, 1] * u[..., 0]) / det[None, :]
-    vert_ok = (a >= 0) & (b >= 0) & (r > 0)
-    vert_val = jnp.where(vert_ok, r, -jnp.inf)
-
+    edge_val, vert_val, a, b = _dual_candidates(points, G, h)
     vals = jnp.concatenate([jnp.zeros((N, 1), points.dtype), edge_val, vert_val], axis=1)
     best = jnp.argmax(vals, axis=1)
     dist = jnp.take_along_axis(vals, best[:, None], axis=1)[:, 0]

@@ -40,16 +40,23 @@ Method
    ``G = K^{-1} [A^T, -q]``, then runs a fixed number of iterations in ``lax.scan``, each two
    small matvecs (``x~ = G [rho z - y; 1]``, ``z~ = A x~``) and fused elementwise updates
    (``sigma`` only regularizes ``K``: the x-update has no proximal term, ``A`` has full column
-   rank through the box rows). Everything is a static-shape, branch-free computation: jit, vmap and reverse-mode
+   rank through the box rows). Everything has static shapes: jit, vmap and reverse-mode
    autodiff (by unrolling) all work; the preconditioner (scaling, ``rho``) is treated as a
    constant under differentiation (``stop_gradient``), which leaves the fixed point unchanged.
-4. OSQP-style *polishing*: from the active set the ADMM iterate suggests (box rows outside their
-   bounds, hinge rows in their quadratic branch), solve the equality-constrained KKT system
-   (regularized, iteratively refined) for a few primal-dual active-set rounds; active ``u`` box
-   rows that active rate rows already imply (``v_0 = v_max = v_prev + a_max dt``) are dropped
-   first, so the system is nonsingular (:func:`_independent_box_rows`); accept it only if
-   it is feasible, its multipliers have the right signs and the hinge set is consistent
-   (``stats.polished``), else keep the ADMM iterate. Gradients then flow through that KKT solve.
+4. OSQP-style *polishing* after every stage: from the active set the ADMM iterate suggests (box
+   rows outside their bounds, hinge rows in their quadratic branch), solve the
+   equality-constrained KKT system for a few primal-dual active-set rounds (Hintermueller-Ito-
+   Kunisch); active ``u`` box rows that active rate rows already imply (``v_0 = v_max = v_prev +
+   a_max dt``) are dropped first, so the system is nonsingular (:func:`_independent_box_rows`).
+   The regularized KKT system is solved through its Schur complement with two Cholesky
+   factorizations (no pivoting) and iteratively refined on the true system. The polished point
+   is accepted only if it is feasible, its multipliers have the right signs, the hinge set is
+   consistent and the active set is a fixed point of the active-set update (``stats.polished``):
+   then it is the QP's optimum, and the remaining stages are skipped (*early exit*, a
+   ``lax.cond``: unbatched a real branch, under vmap a select; ``stats.iterations`` counts the
+   ADMM iterations run). Otherwise ADMM continues; after the last stage the ADMM iterate is
+   returned. Gradients flow through the accepted KKT solve (the exact derivative of the QP
+   solution for its active set) or through the unrolled iterations.
 
 Warm start: :class:`NRMPWarm` holds the unscaled ``(x, z, y)`` and the ``rho`` multiplier of a
 previous solve; :func:`solve` rescales it for the new problem.
@@ -64,7 +71,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jax.scipy.linalg import lu_factor, lu_solve, solve_triangular
+from jax.scipy.linalg import cho_solve, solve_triangular
 
 from mfneupan_jax.robot import linearize
 
@@ -92,7 +99,7 @@ class NRMPConfig:
       max_points: ``K``, obstacle points per horizon step (padded with a mask).
       u_min, u_max: control box ``[v, w]``; ``u_min[0]`` is the reverse-speed limit.
       a_max: acceleration limits ``[a_v, a_w]``; the rate bound per step is ``a_max * dt``.
-      iterations: total ADMM iterations (split evenly over ``stages``).
+      iterations: ADMM iteration budget (split evenly over ``stages``; see ``early_exit``).
       stages: number of rho-adaptation/refactorization stages (``iterations % stages == 0``).
       rho: initial ADMM penalty for constraint rows (scaled space).
       rho_hinge_factor: penalty multiplier for obstacle (squared-hinge) rows.
@@ -104,6 +111,8 @@ class NRMPConfig:
       polish_delta: regularization of the polishing KKT system (refined away).
       polish_refine: iterative-refinement steps per polishing solve.
       polish_tol: tolerance (scaled space) for accepting the polished solution.
+      early_exit: polish after every stage and skip the remaining stages once a polished
+        solution is accepted (``False``: polish once, after the last stage).
     """
 
     horizon: int = 10
@@ -113,7 +122,7 @@ class NRMPConfig:
     u_max: tuple[float, float] = (8.0, 3.0)
     a_max: tuple[float, float] = (8.0, 3.0)
     iterations: int = 400
-    stages: int = 4
+    stages: int = 8
     rho: float = 0.1
     rho_hinge_factor: float = 0.1
     sigma: float = 1e-6
@@ -124,6 +133,8 @@ class NRMPConfig:
     polish_delta: float = 1e-6
     polish_refine: int = 3
     polish_tol: float = 1e-4
+    early_exit: bool = True
+    polish_fixed_point: bool = True
 
     def __post_init__(self):
         if self.horizon < 1 or self.max_points < 0:
@@ -170,7 +181,7 @@ class NRMPProblem(NamedTuple):
 class NRMPStats(NamedTuple):
     """Solver status as data (unscaled infinity norms)."""
 
-    iterations: jax.Array  # int32, iterations run
+    iterations: jax.Array  # int32, ADMM iterations run (fewer after an early exit)
     primal_residual: jax.Array  # ||A x - z||_inf
     dual_residual: jax.Array  # ||P x + q + A^T y||_inf
     objective: jax.Array  # objective() at the returned (s, u, d)
@@ -456,12 +467,24 @@ def _polish(cfg: NRMPConfig, P, q, A, lo, hi, c, b, up, low, act_h, n_box):
         Aa = actf[:, None] * Ab
         bnd = jnp.where(up, hi_b, jnp.where(low, lo_b, 0.0))
         K_true = jnp.block([[H, Aa.T], [Aa, jnp.diag(1.0 - actf)]])
-        K_reg = K_true + jnp.diag(jnp.concatenate([delta * jnp.ones((n,), dtype), -delta * actf]))
+        # Regularized KKT [[H + delta I, Aa^T], [Aa, -delta I]] (inactive rows: nu = rhs) solved by
+        # its Schur complement: two Cholesky factorizations, no pivoting (a pivoted LU costs a
+        # sequential row-permutation loop on CPU), then iterative refinement on the true system.
+        Hi = _spd_inverse(H + delta * eye_n)
+        HiAt = Hi @ Aa.T  # (n, n_box)
+        S = Aa @ HiAt + jnp.diag(delta * actf + (1.0 - actf))
+        Ls = jnp.linalg.cholesky(S)
+
+        def kkt_inv(r):
+            r1, r2 = r[:n], r[n:]
+            nu = cho_solve((Ls, True), HiAt.T @ r1 - actf * r2)
+            x = Hi @ r1 - HiAt @ nu
+            return jnp.concatenate([x, actf * nu + (1.0 - actf) * r2])
+
         rhs = jnp.concatenate([-g, bnd])
-        lu = lu_factor(K_reg)
-        sol = lu_solve(lu, rhs)
+        sol = kkt_inv(rhs)
         for _ in range(cfg.polish_refine):  # static, tiny
-            sol = sol + lu_solve(lu, rhs - K_true @ sol)
+            sol = sol + kkt_inv(rhs - K_true @ sol)
         return sol[:n], sol[n:]
 
     def round_(carry, _):
@@ -471,9 +494,12 @@ def _polish(cfg: NRMPConfig, P, q, A, lo, hi, c, b, up, low, act_h, n_box):
         up_n = nu + (r - hi_b) > 0.0
         low_n = (nu + (r - lo_b) < 0.0) & ~up_n
         act_hn = (Ah @ x + b_h < 0.0) & (c_h > 0.0)
-        return (up_n, low_n, act_hn), (x, nu, up, low, act_h)
+        # A fixed point of the active-set update (with the kept rows compared) is the optimum;
+        # one that would still move a row holds the KKT conditions only to the tolerance.
+        fixed = jnp.all(up_n == up) & jnp.all(low_n == low) & jnp.all(act_hn == act_h)
+        return (up_n, low_n, act_hn), (x, nu, up, low, act_h, fixed)
 
-    (_, _, _), (xs, nus, ups, lows, acts) = lax.scan(
+    (_, _, _), (xs, nus, ups, lows, acts, fixed) = lax.scan(
         round_, (up, low, act_h), None, length=cfg.polish_steps
     )
     x, nu, up, low, act_h = xs[-1], nus[-1], ups[-1], lows[-1], acts[-1]
@@ -484,12 +510,14 @@ def _polish(cfg: NRMPConfig, P, q, A, lo, hi, c, b, up, low, act_h, n_box):
     signs = jnp.all(jnp.where(up, nu >= -tol, True) & jnp.where(low, nu <= tol, True))
     hinge_ok = jnp.all(jnp.where(act_h, g_h <= tol, (g_h >= -tol) | (c_h <= 0.0)))
     valid = feasible & signs & hinge_ok & jnp.all(jnp.isfinite(x))
+    if cfg.polish_fixed_point:
+        valid = valid & fixed[-1]
     return x, nu, valid
 
 def solve(
     cfg: NRMPConfig, weights: NRMPWeights, problem: NRMPProblem, warm: NRMPWarm | None = None
 ) -> NRMPSolution:
-    """Solves one NRMP instance with a fixed number of ADMM iterations (jit with cfg static)."""
+    """Solves one NRMP instance: at most ``cfg.iterations`` ADMM iterations (jit with cfg static)."""
     T = cfg.horizon
     n_box, n_h = _num_rows(cfg)
     dtype = problem.s0.dtype
@@ -538,8 +566,7 @@ def solve(
     one = jnp.ones((1,), dtype)
     eye_n = jnp.eye(n, dtype=dtype)
 
-    def stage(carry, stage_idx):
-        x, z, y, rho_scale = carry
+    def admm_stage(x, z, y, rho_scale, stage_idx):
         # OSQP's rho adaptation (not for the first stage: it keeps the warm start's rho).
         r_p, r_d, n_p, n_d = jax.tree.map(lax.stop_gradient, residuals(x, z, y))
         tiny = jnp.asarray(1e-10, dtype)
@@ -567,27 +594,44 @@ def solve(
             return (x_new, z_new, y_new), None
 
         (x, z, y), _ = lax.scan(it, (x, z, y), None, length=iters_per_stage, unroll=cfg.unroll)
-        return (x, z, y, rho_scale), None
+        return x, z, y, rho_scale
 
-    (x, z, y, rho_scale), _ = lax.scan(
-        stage, (x, z, y, warm.rho_scale.astype(dtype)), jnp.arange(cfg.stages)
-    )
-
-    polished = jnp.zeros((), bool)
-    if cfg.polish_steps > 0:
+    def polish(x, z, y, rho_scale):
         # Active-set guess from the ADMM iterate (OSQP's rule: z + y/rho outside the box).
         rho = rho_rows * rho_scale
         w_ = lax.stop_gradient(z + y / rho)
         up0 = (w_ > hi)[:n_box]
         low0 = (w_ < lo)[:n_box] & ~up0
         act_h0 = ((w_ + b) < 0.0)[n_box:] & (c[n_box:] > 0.0)
-        x_p, nu_p, polished = _polish(cfg, P, q, A, lo, hi, c, b, up0, low0, act_h0, n_box)
-        x = jnp.where(polished, x_p, x)
-        ax = A @ x
+        x_p, nu_p, ok = _polish(cfg, P, q, A, lo, hi, c, b, up0, low0, act_h0, n_box)
+        ax = A @ x_p
         y_h = c * jnp.minimum(ax + b, 0.0)
+        z_p = jnp.where(is_hinge, ax, jnp.clip(ax, lo, hi))
         y_p = jnp.concatenate([nu_p, y_h[n_box:]])
-        z = jnp.where(polished, jnp.where(is_hinge, ax, jnp.clip(ax, lo, hi)), z)
-        y = jnp.where(polished, y_p, y)
+        pick = lambda a, b: jnp.where(ok, a, b)  # noqa: E731
+        return pick(x_p, x), pick(z_p, z), pick(y_p, y), ok
+
+    def stage(carry, stage_idx):
+        x, z, y, rho_scale, done, used = carry
+
+        def run(carry):
+            x, z, y, rho_scale, done, used = carry
+            x, z, y, rho_scale = admm_stage(x, z, y, rho_scale, stage_idx)
+            used = used + iters_per_stage
+            if cfg.polish_steps > 0 and cfg.early_exit:
+                x, z, y, done = polish(x, z, y, rho_scale)
+            return x, z, y, rho_scale, done, used
+
+        if cfg.polish_steps > 0 and cfg.early_exit:
+            # Skip the remaining stages once a polished solution is accepted (a verified KKT
+            # point of the convex QP): unbatched a real branch, under vmap a select.
+            return lax.cond(done, lambda c: c, run, carry), None
+        return run(carry), None
+
+    carry = (x, z, y, warm.rho_scale.astype(dtype), jnp.zeros((), bool), jnp.zeros((), jnp.int32))
+    (x, z, y, rho_scale, polished, used), _ = lax.scan(stage, carry, jnp.arange(cfg.stages))
+    if cfg.polish_steps > 0 and not cfg.early_exit:
+        x, z, y, polished = polish(x, z, y, rho_scale)
 
     # Unscale.
     x_u = D * x
@@ -604,7 +648,7 @@ def solve(
     Ax = (ax / E)[:n_box]
     viol = jnp.max(jnp.maximum(jnp.maximum(qp.lo[:n_box] - Ax, Ax - qp.hi[:n_box]), 0.0))
     stats = NRMPStats(
-        iterations=jnp.asarray(cfg.iterations, jnp.int32),
+        iterations=used,
         primal_residual=r_p,
         dual_residual=r_d,
         objective=objective(cfg, weights, problem, s, u, d),

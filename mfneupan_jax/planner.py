@@ -26,8 +26,12 @@ One control step (:func:`step`)
    nominal controls; the nominal states are their rollout through the nonlinear unicycle from the
    current pose. The ADMM state is shifted the same way.
 4. *PAN*, at most ``iter_num`` iterations (``lax.while_loop``): move each point to ``o + t dt v`` for
-   ``t = 0..T``, transform to the robot frame at ``s_bar_t`` and run DUNE on the whole
-   ``(T+1, N_d, 2)`` batch; for ``t = 1..T`` keep the ``K`` points of smallest estimated distance
+   ``t = 0..T``, transform to the robot frame at ``s_bar_t``, rank them per step by the exact
+   polygon clearance (:func:`mfneupan_jax.dune.polygon_clearance`, ``O(E)`` a point) and run
+   DUNE on the ``(T+1, C, 2)`` batch of the ``C = dune_candidate_factor * K`` nearest per step
+   (``dune_candidate_factor = 0``: the whole ``(T+1, N_d, 2)`` batch; DUNE's estimate is within
+   millimetres of the clearance, so the selection below is the same, at a fraction of the network
+   cost); for ``t = 1..T`` keep the ``K`` points of smallest estimated distance
    (``lax.top_k``; invalid points have distance ``+inf`` and are masked), with
    ``lambda = -R(th_bar_t) G^T mu``, ``mu^T h`` and the heading sensitivity
    ``lam_th = mu^T G (q_y, -q_x)`` (the derivative of ``mu^T (G R(th)^T (o - p) - h)`` in ``th``,
@@ -104,7 +108,7 @@ from jax import lax
 from mfneupan_jax import nrmp as nrmp_lib
 from mfneupan_jax import path as path_lib
 from mfneupan_jax.config import ConfigError, from_dict
-from mfneupan_jax.dune import DuneParams, dune_mu, load_dune
+from mfneupan_jax.dune import DuneParams, dune_mu, load_dune, polygon_clearance
 from mfneupan_jax.robot import Robot, make_robot, rollout, rotation, unicycle_step
 
 __all__ = [
@@ -128,7 +132,7 @@ _NRMP_DEFAULT = nrmp_lib.NRMPConfig()
 _NRMP_FIELDS = {f.name for f in dataclasses.fields(nrmp_lib.NRMPConfig)}
 _NRMP_SOLVER_OPTIONS = (
     "iterations", "stages", "rho", "rho_hinge_factor", "sigma", "alpha", "scaling_iters",
-    "polish_steps",
+    "polish_steps", "early_exit",
 )
 
 
@@ -147,6 +151,8 @@ class PlannerConfig:
       max_accel: ``[a_v, a_w]``; per-step rate limit ``max_accel * dt``.
       dune_max_num: ``N_d``, points kept for DUNE (uniform downsampling beyond).
       nrmp_max_num: ``K``, points per horizon step in NRMP.
+      dune_candidate_factor: DUNE runs, per horizon step, on the ``dune_candidate_factor * K``
+        points nearest by the exact polygon clearance (capped at ``N_d``); ``0``: on all ``N_d``.
       max_input_points: ``N``, static padded input size of :class:`Planner` (more are decimated).
       iter_num: PAN iterations (static).
       iter_threshold: early stop when the nominal moves less than this (see module docstring).
@@ -175,6 +181,7 @@ class PlannerConfig:
     max_accel: tuple[float, float] = (8.0, 3.0)
     dune_max_num: int = 100
     nrmp_max_num: int = 10
+    dune_candidate_factor: int = 2
     max_input_points: int = 512
     iter_num: int = 2
     iter_threshold: float = 0.1
@@ -198,6 +205,7 @@ class PlannerConfig:
     nrmp_alpha: float = _NRMP_DEFAULT.alpha
     nrmp_scaling_iters: int = _NRMP_DEFAULT.scaling_iters
     nrmp_polish_steps: int = getattr(_NRMP_DEFAULT, "polish_steps", 0)
+    nrmp_early_exit: bool = _NRMP_DEFAULT.early_exit
     heading_sensitivity: bool = True
     ref_speed_margin: float | None = 1.0
     stall_speed: float = 0.2
@@ -219,6 +227,8 @@ class PlannerConfig:
             raise ValueError("dune_max_num, nrmp_max_num and max_input_points must be >= 1")
         if self.nrmp_max_num > self.dune_max_num:
             raise ValueError("nrmp_max_num must not exceed dune_max_num")
+        if self.dune_candidate_factor < 0:
+            raise ValueError(f"dune_candidate_factor must be >= 0, got {self.dune_candidate_factor}")
         if self.iter_num < 1:
             raise ValueError(f"iter_num must be >= 1, got {self.iter_num}")
         if not 0.0 <= self.v_filter < 1.0:
@@ -498,26 +508,34 @@ def _detour_offset(
     """
     n = int(math.floor(cfg.detour_max_offset / cfg.detour_step + 1e-9))
     dtype = ref.s_ref.dtype
-    offs = cfg.detour_step * jnp.arange(-n, n + 1, dtype=dtype)  # (C,)
-    poses = jax.vmap(lambda o: _shift_reference(ref.s_ref, o))(offs)  # (C, T+1, 3)
-    C, T1 = poses.shape[0], poses.shape[1]
-    flat = poses.reshape(C * T1, 3)
-    q = _to_robot_frame(jnp.broadcast_to(pts[None], (C * T1,) + pts.shape), flat)
-    sd = jnp.max(q @ dune.G.T - dune.h[None, None, :], axis=-1)  # (C T1, N) lower bound
-    sd = jnp.where(valid[None, :], sd, jnp.inf)
-    clear = jnp.min(sd.reshape(C, T1 * pts.shape[0]), axis=-1)  # (C,)
-    free = clear >= cfg.detour_clearance
-    score = jnp.abs(offs - offset_prev) - 1e-3 * jnp.minimum(clear, 10.0)
-    best = offs[jnp.argmin(jnp.where(free, score, jnp.inf))]
-    blocked = ~free[n]
-    hold_prev = hold
-    horizon_end = ref.progress + cfg.receding * cfg.step_time * cfg.ref_speed
-    hold = jnp.where(blocked, jnp.maximum(hold, horizon_end), hold)
-    keep = blocked | (ref.progress < hold)
-    chosen = jnp.where(keep, jnp.where(jnp.any(free), best, offset_prev), 0.0)
-    kept = jnp.where(ref.progress < hold_prev, offset_prev, 0.0)
-    new = jnp.where(choose, chosen, kept)
-    hold = jnp.where(choose, hold, hold_prev)
+    offset_prev = jnp.asarray(offset_prev, dtype)
+    hold_prev = jnp.asarray(hold, dtype)
+
+    def choose_offset(_):
+        offs = cfg.detour_step * jnp.arange(-n, n + 1, dtype=dtype)  # (C,)
+        poses = jax.vmap(lambda o: _shift_reference(ref.s_ref, o))(offs)  # (C, T+1, 3)
+        C, T1 = poses.shape[0], poses.shape[1]
+        flat = poses.reshape(C * T1, 3)
+        q = _to_robot_frame(jnp.broadcast_to(pts[None], (C * T1,) + pts.shape), flat)
+        sd = jnp.max(q @ dune.G.T - dune.h[None, None, :], axis=-1)  # (C T1, N) lower bound
+        sd = jnp.where(valid[None, :], sd, jnp.inf)
+        clear = jnp.min(sd.reshape(C, T1 * pts.shape[0]), axis=-1)  # (C,)
+        free = clear >= cfg.detour_clearance
+        score = jnp.abs(offs - offset_prev) - 1e-3 * jnp.minimum(clear, 10.0)
+        best = offs[jnp.argmin(jnp.where(free, score, jnp.inf))]
+        blocked = ~free[n]
+        horizon_end = ref.progress + cfg.receding * cfg.step_time * cfg.ref_speed
+        new_hold = jnp.where(blocked, jnp.maximum(hold_prev, horizon_end), hold_prev)
+        keep = blocked | (ref.progress < new_hold)
+        chosen = jnp.where(keep, jnp.where(jnp.any(free), best, offset_prev), 0.0)
+        return chosen.astype(dtype), new_hold.astype(dtype)
+
+    def keep_offset(_):
+        kept = jnp.where(ref.progress < hold_prev, offset_prev, 0.0)
+        return kept.astype(dtype), hold_prev
+
+    # The candidate check runs only while stalled (unbatched: a real branch).
+    new, hold = lax.cond(choose, choose_offset, keep_offset, None)
     final = ref.remaining <= cfg.approach_radius
     return jnp.where(final, 0.0, new).astype(dtype), hold.astype(dtype)
 
@@ -615,29 +633,44 @@ def step(
     q_s = params.weights.q_s * (1.0 + relax * (cfg.stall_q_gain - 1.0))
     weights = params.weights._replace(d_max=d_max, q_s=q_s)
 
+    # DUNE candidates per step: the n_c points nearest by the exact polygon clearance (all N_d
+    # when n_c = N_d). DUNE's estimate is within millimetres of that clearance, so its K nearest
+    # are among them; the network then runs on (T+1, n_c) points instead of (T+1, N_d).
+    n_c = n_d if cfg.dune_candidate_factor == 0 else min(n_d, cfg.dune_candidate_factor * K)
+
     def features(s_bar):
-        q = _to_robot_frame(world, s_bar)
-        mu = dune_mu(dune, q)  # (T+1, N_d, E)
+        q = _to_robot_frame(world, s_bar)  # (T+1, N_d, 2)
+        if n_c < n_d:
+            rank = jnp.where(step_valid, polygon_clearance(q, dune.G, dune.h), jnp.inf)
+            # (The barrier keeps XLA from turning this top_k into a full sort on CPU.)
+            neg_rank, cand = lax.optimization_barrier(lax.top_k(-rank, n_c))  # (T+1, n_c)
+            q = jnp.take_along_axis(q, cand[..., None], axis=1)
+            c_valid = neg_rank > -jnp.inf
+        else:
+            cand = jnp.broadcast_to(jnp.arange(n_d, dtype=jnp.int32)[None], (T + 1, n_d))
+            c_valid = step_valid
+        mu = dune_mu(dune, q)  # (T+1, n_c, E)
         dist = jnp.sum(mu * (q @ dune.G.T - dune.h[None, None, :]), axis=-1)
-        dist = jnp.where(step_valid & jnp.isfinite(dist), dist, jnp.inf)
+        dist = jnp.where(c_valid & jnp.isfinite(dist), dist, jnp.inf)
         # Heading sensitivity of the estimate (mu fixed): d/dth R(th)^T (o - p) = (q_y, -q_x).
         dq = jnp.stack([q[..., 1], -q[..., 0]], axis=-1)
         lam_th = jnp.sum(mu * (dq @ dune.G.T), axis=-1)
-        return (mu, lam_th), dist
+        return (mu, lam_th, cand), dist
 
     def problem_for(s_bar, u_bar, mu, dist):
         d = dist[1:]
-        neg, sel = lax.top_k(-d, k_sel)  # (T, k_sel)
+        neg, sel = lax.top_k(-d, k_sel)  # (T, k_sel) indices into the candidates
         sel_mask = jnp.isfinite(neg)
         gather = lambda a: jnp.take_along_axis(a, sel.reshape(sel.shape + (1,) * (a.ndim - 2)), axis=1)  # noqa: E731
-        o = gather(world[1:])  # (T, k, 2)
-        mu, lam_th = mu
+        mu, lam_th, cand = mu
+        orig = jnp.take_along_axis(cand[1:], sel, axis=1)  # (T, k_sel) indices into N_d
+        o = jnp.take_along_axis(world[1:], orig[..., None], axis=1)  # (T, k, 2)
         m = gather(mu[1:])  # (T, k, E)
         g = jnp.take_along_axis(lam_th[1:], sel, axis=1)
         R = rotation(s_bar[1:, 2])  # (T, 2, 2)
         lam = -jnp.einsum("tij,tkj->tki", R, m @ dune.G)
         mu_h = m @ dune.h
-        w = jnp.take_along_axis(jnp.broadcast_to(pw[None], (T, n_d)), sel, axis=1)
+        w = jnp.take_along_axis(jnp.broadcast_to(pw[None], (T, n_d)), orig, axis=1)
         if k_sel < K:
             padw = ((0, 0), (0, K - k_sel))
             o = jnp.pad(o, padw + ((0, 0),))

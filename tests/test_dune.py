@@ -24,6 +24,7 @@ from mfneupan_jax.dune import (
     evaluate_dune,
     init_dune,
     load_dune,
+    polygon_clearance,
     sample_points,
     save_dune,
     train_dune,
@@ -209,3 +210,22 @@ def test_train_script_tiny_multirun(tmp_path):
         assert params.G.shape == (robot.num_edges, 2)
     # The shipped checkpoint was not touched.
     assert json.loads((DEFAULT_CHECKPOINT / "meta.json").read_text())["train"]["steps"] > 20
+
+
+@pytest.mark.parametrize("robot", [DIFF, HEXAGON], ids=["diff", "hexagon"])
+def test_polygon_clearance_is_the_exact_signed_distance(robot):
+    """Outside: the exact distance to the polygon; inside: the (negative) largest edge margin."""
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(-4, 4, (4000, 2))
+    ours = np.asarray(polygon_clearance(jnp.asarray(pts), robot.G, robot.h), np.float64)
+    exact = point_polygon_distance(pts, robot.vertex_array)
+    margin = np.max(pts @ np.asarray(robot.G).T - np.asarray(robot.h), axis=1)
+    outside = margin > 0
+    assert outside.sum() > 1000 and (~outside).sum() > 50
+    np.testing.assert_allclose(ours[outside], exact[outside], atol=1e-5)
+    np.testing.assert_allclose(ours[~outside], margin[~outside], atol=1e-5)
+    # batched shapes, as the planner calls it
+    grid = jnp.asarray(pts[:600].reshape(3, 200, 2), jnp.float32)
+    np.testing.assert_allclose(
+        np.asarray(polygon_clearance(grid, robot.G, robot.h)).ravel(), ours[:600], atol=1e-5
+    )

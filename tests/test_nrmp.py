@@ -275,7 +275,10 @@ def test_vmap_equals_single_solves(jsolve):
     batched = jax.jit(jax.vmap(lambda p: nrmp.solve(CFG, WEIGHTS, p)))(stack(pbs))
     for i, pb in enumerate(pbs):
         single = jsolve(CFG, WEIGHTS, to_jax(pb))
-        np.testing.assert_allclose(np.asarray(batched.u[i]), np.asarray(single.u), atol=1e-4)
+        # Same stages run and the same polished optimum; batched matmuls round differently, which
+        # the weakly curved last turn rate (curvature ~ (q_s dt)^2) amplifies to ~1e-4.
+        assert int(batched.stats.iterations[i]) == int(single.stats.iterations)
+        np.testing.assert_allclose(np.asarray(batched.u[i]), np.asarray(single.u), atol=5e-4)
         np.testing.assert_allclose(np.asarray(batched.d[i]), np.asarray(single.d), atol=1e-4)
 
 
@@ -340,6 +343,28 @@ def test_warm_start_converges_at_least_as_well():
         res = lambda sol: max(float(sol.stats.primal_residual), float(sol.stats.dual_residual))  # noqa: E731
         assert err(warm) <= err(cold) + 1e-6
         assert res(warm) <= res(cold) + 1e-6
+
+
+def test_early_exit_matches_the_full_budget(reference_set):
+    """The early exit (a polished, fixed-point KKT solution ends the solve) returns the optimum
+    the full iteration budget reaches, with fewer iterations; warm-started it exits after the
+    first stage."""
+    fams, pbs, refs = reference_set
+    batch = stack(pbs)
+    solve = lambda cfg: jax.jit(jax.vmap(lambda p: nrmp.solve(cfg, WEIGHTS, p)))(batch)  # noqa: E731
+    early = solve(CFG)
+    full = solve(dataclasses.replace(CFG, early_exit=False))
+    assert np.all(np.asarray(full.stats.iterations) == CFG.iterations)
+    its = np.asarray(early.stats.iterations)
+    assert np.all(its % (CFG.iterations // CFG.stages) == 0) and np.all(its <= CFG.iterations)
+    assert np.mean(its) < 0.5 * CFG.iterations
+    np.testing.assert_allclose(np.asarray(early.stats.objective), np.asarray(full.stats.objective),
+                               rtol=1e-4, atol=1e-4)
+    assert np.max(np.abs(np.asarray(early.u) - np.asarray(full.u))) <= 1e-2
+    rewarm = jax.jit(jax.vmap(lambda p, w: nrmp.solve(CFG, WEIGHTS, p, w)))(batch, early.warm)
+    assert np.all(np.asarray(rewarm.stats.polished))
+    assert np.all(np.asarray(rewarm.stats.iterations) == CFG.iterations // CFG.stages)
+    assert np.max(np.abs(np.asarray(rewarm.u) - np.asarray(early.u))) <= 1e-3
 
 
 def test_gradients_match_finite_differences_float64():

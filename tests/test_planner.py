@@ -233,6 +233,29 @@ def test_downsampling_and_step_index(params):
     assert np.all(np.isfinite(np.asarray(out.action)))
 
 
+def test_dune_candidates_give_the_full_batch_result(params):
+    """DUNE on the ``dune_candidate_factor * K`` nearest points per step (by exact clearance)
+    plans like DUNE on all ``N_d`` points: same selection, so the same NRMP problems."""
+    full = pl.PlannerConfig(dune_candidate_factor=0)
+    path = pl.make_path(CFG, [[0, 0, 0], [12, 0, 0]])
+    rng = np.random.default_rng(11)
+    for trial in range(4):
+        pose = jnp.asarray([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.3)])
+        state = pl.init_state(CFG, path, pose)._replace(
+            u_bar=jnp.tile(jnp.asarray([[2.0, 0.0]]), (CFG.receding, 1))
+        )
+        pts = np.concatenate([rng.uniform([2, -4], [9, 4], (150, 2)),
+                              rng.normal([4.0, 0.3], 0.4, (40, 2))]).astype(np.float32)
+        pts = pts[np.hypot(pts[:, 0] - pose[0], pts[:, 1] - pose[1]) > 1.8]
+        args = (pose,) + _padded(pts)
+        a = pl.step_jit(params, CFG, state, *args)
+        b = pl.step_jit(params, full, state, *args)
+        assert int(a.stats.pan_iterations) == int(b.stats.pan_iterations), trial
+        np.testing.assert_allclose(float(a.min_distance), float(b.min_distance), atol=1e-5)
+        np.testing.assert_allclose(np.asarray(a.opt_controls), np.asarray(b.opt_controls), atol=2e-3)
+        np.testing.assert_allclose(np.asarray(a.action), np.asarray(b.action), atol=1e-3)
+
+
 def test_vmap_over_a_batch_of_states(params):
     path = pl.make_path(CFG, [[0, 0, 0], [10, 0, 0]])
     poses = jnp.stack([jnp.array([0.2 * i, 0.1 * (i - 4), 0.05 * i]) for i in range(8)])
