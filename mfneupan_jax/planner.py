@@ -960,7 +960,7 @@ class Planner:
         if self.state is None:
             self.reset(pose)
         out = step_jit(
-            self.params, cfg, self.state, jnp.asarray(pose, jnp.float32), P, M, V, W, S
+            self.params, cfg, self.state, np.asarray(pose, np.float32), P, M, V, W, S
         )
         self.state = out.state
         return out
