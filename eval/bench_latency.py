@@ -7,9 +7,12 @@ Measured after warm-up with XLA and BLAS on one CPU thread (set below before jax
 an explicit environment setting wins):
   planner_step_ms    one ``Planner.step`` call (numpy in, action out) with ``num_points`` obstacle points
   pure_step_ms       the jitted pure ``planner.step`` alone (no Python padding/validation)
-  dune_forward_ms    median ms of DUNE on the (T+1, dune_max_num, 2) batch of one PAN iteration
-                     (``dune_forward_ms_stats``: median, p95)
-  nrmp_solve_ms      median ms of one NRMP solve at the planner's sizes (``nrmp_solve_ms_stats``)
+  dune_forward_ms    median ms of DUNE on the batch of one PAN iteration: (T+1, C, 2), the C =
+                     dune_candidate_factor * nrmp_max_num candidates per step (``dune_forward_points``;
+                     ``dune_forward_ms_stats``: median, p95)
+  nrmp_solve_ms      median ms of one NRMP solve at the planner's sizes, warm-started like the
+                     planner (``nrmp_solve_ms_stats``, ``nrmp_iterations``); ``nrmp_solve_cold_ms``
+                     the same problem from a cold start
   compile_s          jit lowering + compilation of the planner step
   throughput         vmapped steps per second at each batch size
   dune_train         training time and validation accuracy of DUNE with configs/train/dune.yaml
@@ -41,7 +44,7 @@ from mfneupan_jax import nrmp as nrmp_lib  # noqa: E402
 from mfneupan_jax import planner as planner_lib  # noqa: E402
 from mfneupan_jax.config import from_dict  # noqa: E402
 from mfneupan_jax.dune import DuneConfig, DuneTrainConfig, dune_mu, evaluate_dune, train_dune  # noqa: E402
-from mfneupan_jax.robot import make_robot, rotation  # noqa: E402
+from mfneupan_jax.robot import make_robot, rollout, rotation  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -108,38 +111,54 @@ def bench_planner(planner: planner_lib.Planner, num_points: int, repeats: int, w
     pure = lambda: planner_lib.step_jit(*args).action  # noqa: E731
     pure_ms = _time(pure, repeats, warmup)
 
-    # DUNE forward on the batch PAN evaluates per iteration.
+    # DUNE forward on the batch PAN evaluates per iteration: the candidates of every step.
     T, nd = cfg.receding, cfg.dune_max_num
-    q = jnp.asarray(np.random.default_rng(1).uniform(-10, 10, (T + 1, nd, 2)), jnp.float32)
+    nc = nd if cfg.dune_candidate_factor == 0 else min(nd, cfg.dune_candidate_factor * cfg.nrmp_max_num)
+    q = jnp.asarray(np.random.default_rng(1).uniform(-10, 10, (T + 1, nc, 2)), jnp.float32)
     dune_fn = jax.jit(dune_mu)
     dune_ms = _time(lambda: dune_fn(planner.params.dune, q), repeats, warmup)
 
-    # One NRMP solve with the problem the planner built for this scene.
+    # One NRMP solve of the problem the planner builds for this scene, warm-started like the
+    # planner (the previous step's solution shifted by one step), and cold.
     ncfg = cfg.nrmp_config
-    problem = nrmp_problem(planner, pose, pts)
+    problem, warm = nrmp_problem(planner, sim["pose"], pts)
     solve = jax.jit(nrmp_lib.solve, static_argnums=(0,))
     w = planner.params.weights
-    nrmp_ms = _time(lambda: solve(ncfg, w, problem).u, repeats, warmup)
-    sol = solve(ncfg, w, problem)
+    nrmp_ms = _time(lambda: solve(ncfg, w, problem, warm).u, repeats, warmup)
+    cold_ms = _time(lambda: solve(ncfg, w, problem).u, repeats, warmup)
+    sol = solve(ncfg, w, problem, warm)
+    cold = solve(ncfg, w, problem)
     return {
         "planner_step_ms": step_ms,
         "pure_step_ms": pure_ms,
         "dune_forward_ms": dune_ms["median"],
         "dune_forward_ms_stats": dune_ms,
+        "dune_forward_points": int((T + 1) * nc),
         "nrmp_solve_ms": nrmp_ms["median"],
         "nrmp_solve_ms_stats": nrmp_ms,
+        "nrmp_iterations": int(sol.stats.iterations),
         "nrmp_primal_residual": float(sol.stats.primal_residual),
+        "nrmp_solve_cold_ms": cold_ms["median"],
+        "nrmp_solve_cold_ms_stats": cold_ms,
+        "nrmp_cold_iterations": int(cold.stats.iterations),
         "compile_s": compile_s,
     }
 
 
-def nrmp_problem(planner: planner_lib.Planner, pose, pts) -> nrmp_lib.NRMPProblem:
-    """The NRMP problem of the first PAN iteration for ``pts`` at ``pose`` (built like the planner)."""
+def nrmp_problem(planner: planner_lib.Planner, pose, pts):
+    """The first PAN iteration's NRMP problem and warm start at ``pose`` (built like the planner).
+
+    The nominal is the planner state's controls shifted by one step and rolled out from ``pose``;
+    the ``K`` points of smallest DUNE distance per step constrain it.
+    """
     cfg, dune = planner.cfg, planner.params.dune
     T, K, dt = cfg.receding, cfg.nrmp_max_num, cfg.step_time
     state = planner.state
-    ref = planner_lib._reference(cfg, state.path, jnp.asarray(pose, jnp.float32), state.progress)
-    s_bar, u_bar = state.s_bar, state.u_bar
+    pose = jnp.asarray(pose, jnp.float32)
+    ref = planner_lib._reference(cfg, state.path, pose, state.progress)
+    u_bar = jnp.concatenate([state.u_bar[1:], state.u_bar[-1:]], axis=0)
+    s_bar = rollout(pose, u_bar, dt)
+    warm = planner_lib._shift_warm(cfg, state.warm)
     world = jnp.broadcast_to(jnp.asarray(pts, jnp.float32)[None], (T, len(pts), 2))
     R = rotation(s_bar[1:, 2])
     q = jnp.einsum("tji,tnj->tni", R, world - s_bar[1:, None, :2])
@@ -149,11 +168,12 @@ def nrmp_problem(planner: planner_lib.Planner, pose, pts) -> nrmp_lib.NRMPProble
     o = jnp.take_along_axis(world, sel[..., None], axis=1)
     m = jnp.take_along_axis(mu, sel[..., None], axis=1)
     lam = -jnp.einsum("tij,tkj->tki", R, m @ dune.G)
-    return nrmp_lib.NRMPProblem(
-        s0=jnp.asarray(pose, jnp.float32), s_bar=s_bar, u_bar=u_bar, s_ref=ref.s_ref,
-        v_ref=ref.v_ref, u_prev=jnp.zeros((2,), jnp.float32), points=o, lam=lam, mu_h=m @ dune.h,
+    problem = nrmp_lib.NRMPProblem(
+        s0=pose, s_bar=s_bar, u_bar=u_bar, s_ref=ref.s_ref,
+        v_ref=ref.v_ref, u_prev=state.last_action, points=o, lam=lam, mu_h=m @ dune.h,
         weights=jnp.ones((T, K), jnp.float32), mask=jnp.ones((T, K), bool),
     )
+    return problem, warm
 
 
 def bench_throughput(planner: planner_lib.Planner, num_points: int, batches, repeats: int) -> list:
@@ -211,15 +231,16 @@ def _table(res: dict) -> str:
     rows = [("planner step (Planner.step)", res["planner_step_ms"]),
             ("planner step (pure, jitted)", res["pure_step_ms"]),
             ("DUNE forward", res["dune_forward_ms_stats"]),
-            ("NRMP solve", res["nrmp_solve_ms_stats"])]
+            ("NRMP solve (warm, as in the planner)", res["nrmp_solve_ms_stats"]),
+            ("NRMP solve (cold)", res["nrmp_solve_cold_ms_stats"])]
     for k in ("perception_ms", "perception_3d_ms"):
         if k in res:
             rows.append((k.replace("_ms", "").replace("_", " "), res[k]))
-    lines = [f"{'what':32s} {'median ms':>10s} {'p95 ms':>10s}"]
-    lines += [f"{n:32s} {r['median']:10.3f} {r['p95']:10.3f}" for n, r in rows]
-    lines.append(f"{'jit compile (s)':32s} {res['compile_s']:10.2f}")
+    lines = [f"{'what':36s} {'median ms':>10s} {'p95 ms':>10s}"]
+    lines += [f"{n:36s} {r['median']:10.3f} {r['p95']:10.3f}" for n, r in rows]
+    lines.append(f"{'jit compile (s)':36s} {res['compile_s']:10.2f}")
     for t in res["throughput"]:
-        lines.append(f"{'throughput batch ' + str(t['batch']):32s} {t['steps_per_s']:10.0f} steps/s")
+        lines.append(f"{'throughput batch ' + str(t['batch']):36s} {t['steps_per_s']:10.0f} steps/s")
     if res.get("dune_train"):
         d = res["dune_train"]
         lines.append(

@@ -127,7 +127,7 @@ class NRMPConfig:
     rho_hinge_factor: float = 0.1
     sigma: float = 1e-6
     alpha: float = 1.6
-    scaling_iters: int = 10
+    scaling_iters: int = 5
     unroll: int = 1
     polish_steps: int = 2
     polish_delta: float = 1e-6

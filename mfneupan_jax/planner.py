@@ -908,6 +908,20 @@ class Planner:
             raise ValueError("set_path() must be called before reset()")
         self.state = init_state(self.cfg, self.path, jnp.asarray(_check_pose(pose), jnp.float32))
 
+    def _defaults(self):
+        """Cached padded default velocities (0), weights (1) and step indices (-1).
+
+        numpy like the arrays passed when given, so both hit the same jit cache entry.
+        """
+        m = self.cfg.max_input_points
+        if getattr(self, "_default_inputs", None) is None or self._default_inputs[0].shape[0] != m:
+            arrays = (np.zeros((m, 2), np.float32), np.ones((m,), np.float32),
+                      np.full((m,), -1, np.int32))
+            for a in arrays:
+                a.flags.writeable = False
+            self._default_inputs = arrays
+        return self._default_inputs
+
     def step(self, pose, points=None, velocities=None, point_weights=None, step_index=None):
         """One control step; returns the :class:`PlannerOutput` (jax arrays) and keeps the state.
 
@@ -933,30 +947,47 @@ class Planner:
             else:
                 raise ValueError(f"points must have shape (N, 2), got {pts.shape}")
         n = pts.shape[0]
-        vel = _optional(velocities, (n, 2), "velocities", np.float64, 0.0)
-        pw = _optional(point_weights, (n,), "point_weights", np.float64, 1.0)
-        sidx = _optional(step_index, (n,), "step_index", None, -1)
-        if sidx.size and not np.all(np.equal(np.mod(sidx, 1), 0)):
-            raise ValueError("step_index must hold integers")
-        sidx = sidx.astype(np.int64)
-        if np.any((sidx < -1) | (sidx > cfg.receding)):
-            raise ValueError(f"step_index values must be -1 or in 0..{cfg.receding}")
-        if np.any(pw[np.isfinite(pw)] < 0):
-            raise ValueError("point_weights must be >= 0")
-        keep = np.all(np.isfinite(pts), axis=1) & np.all(np.isfinite(vel), axis=1) & np.isfinite(pw)
-        pts, vel, pw, sidx = pts[keep], vel[keep], pw[keep], sidx[keep]
         m = cfg.max_input_points
-        if pts.shape[0] > m:
-            sel = np.linspace(0, pts.shape[0] - 1, m).round().astype(np.int64)
-            logger.debug("decimating %d points to max_input_points=%d", pts.shape[0], m)
-            pts, vel, pw, sidx = pts[sel], vel[sel], pw[sel], sidx[sel]
+        keep = np.isfinite(pts).all(axis=1)
+        # Optional inputs left out pass cached defaults (no per-step validation or transfer).
+        vel = pw = sidx = None
+        if velocities is not None:
+            vel = _optional(velocities, (n, 2), "velocities", np.float64, 0.0)
+            keep &= np.isfinite(vel).all(axis=1)
+        if point_weights is not None:
+            pw = _optional(point_weights, (n,), "point_weights", np.float64, 1.0)
+            if np.any(pw[np.isfinite(pw)] < 0):
+                raise ValueError("point_weights must be >= 0")
+            keep &= np.isfinite(pw)
+        if step_index is not None:
+            sidx = _optional(step_index, (n,), "step_index", None, -1)
+            if sidx.size and not np.all(np.equal(np.mod(sidx, 1), 0)):
+                raise ValueError("step_index must hold integers")
+            sidx = sidx.astype(np.int64)
+            if np.any((sidx < -1) | (sidx > cfg.receding)):
+                raise ValueError(f"step_index values must be -1 or in 0..{cfg.receding}")
+        rows = None if keep.all() else np.flatnonzero(keep)
+        if (n if rows is None else rows.size) > m:
+            base = np.arange(n) if rows is None else rows
+            rows = base[np.linspace(0, base.size - 1, m).round().astype(np.int64)]
+            logger.debug("decimating %d points to max_input_points=%d", base.size, m)
+        take = (lambda a: a) if rows is None else (lambda a: a[rows])  # noqa: E731
+        pts = take(pts)
         k = pts.shape[0]
         P = np.zeros((m, 2), np.float32)
-        V = np.zeros((m, 2), np.float32)
-        W = np.ones((m,), np.float32)
-        S = np.full((m,), -1, np.int32)
         M = np.zeros((m,), bool)
-        P[:k], V[:k], W[:k], S[:k], M[:k] = pts, vel, pw, sidx, True
+        P[:k], M[:k] = pts, True
+        defaults = self._defaults()
+        V, W, S = defaults
+        if vel is not None:
+            V = np.zeros((m, 2), np.float32)
+            V[:k] = take(vel)
+        if pw is not None:
+            W = np.ones((m,), np.float32)
+            W[:k] = take(pw)
+        if sidx is not None:
+            S = np.full((m,), -1, np.int32)
+            S[:k] = take(sidx)
         if self.state is None:
             self.reset(pose)
         out = step_jit(

@@ -217,6 +217,10 @@ def test_no_recompile_when_point_count_changes(dune):
     rng = np.random.default_rng(1)
     for n in (0, 7, 150, 700):
         planner.step([0.1, 0, 0], rng.uniform(2, 8, (n, 2)))
+    # optional inputs given or left out: the same compiled step
+    planner.step([0.1, 0, 0], [[3.0, 2.0]], velocities=[[0.5, 0.0]], point_weights=[2.0],
+                 step_index=[-1])
+    planner.step([0.1, 0, 0], [[3.0, 2.0]], velocities=[[0.5, 0.0]])
     assert pl.step_jit._cache_size() == size
 
 
