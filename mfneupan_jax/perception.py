@@ -47,8 +47,11 @@ Pipeline of :func:`perceive` (one frame)
    (nearest neighbour within ``icp_trim``; line normals ``n`` from each previous point's nearest
    same-track neighbour; ``t <- t + (sum n n^T + icp_prior I)^-1 sum n n^T r``, started from the
    predicted ``v dt``; point-to-line, since the beams hit different surface points every frame)
-   gives ``z_v = t / dt``, fused as a second update with ``H_v = [0, I]``,
-   ``R_v = icp_velocity_noise^2 I``. Unlike the centroid, it does not slide when the visible part
+   gives ``z_v = t / dt``, fused as a second update with ``H_v = [0, I]`` and
+   ``R_v = icp_velocity_noise^2 (n / 2) (sum n n^T + icp_prior I)^-1`` over the ``n`` registered
+   points: ``icp_velocity_noise^2 I`` when the normals span the plane, large along the tangent of
+   a single straight face (there the registration only repeats the prediction; an isotropic
+   ``R_v`` pinned the filtered velocity to its own prediction along the face). Unlike the centroid, it does not slide when the visible part
    of an object changes with the viewpoint.
 9. *Point velocities*: each point inherits its cluster's track ``v_hat`` when the track is
    confirmed (``hits >= min_hits``), the cluster is not *static* (extent ``<= static_extent``:
@@ -159,7 +162,7 @@ class PerceptionConfig:
     gate: float = 1.0
     max_misses: int = 3
     min_hits: int = 3
-    process_noise: float = 1.0
+    process_noise: float = 3.0
     measurement_noise: float = 0.2
     initial_velocity_std: float = 2.0
     alpha: float = 0.7
@@ -535,7 +538,11 @@ def icp_velocity(cfg: PerceptionConfig, points, mask, labels, match, track_id, v
       prev_points, prev_mask, prev_track_id: the previous frame's points and their track ids.
 
     Returns:
-      ``(velocity (K, 2), ok (K,) bool)``.
+      ``(velocity (K, 2), ok (K,) bool, cov (K, 2, 2))``; ``cov`` is the measurement covariance
+      ``icp_velocity_noise^2 (n / 2) (sum n n^T + icp_prior I)^-1`` (``n`` registered points):
+      ``icp_velocity_noise^2 I`` when the normals cover all directions, large along a direction
+      no normal constrains (the tangent of a single straight face, where the registration only
+      echoes the predicted motion and must not pin the Kalman velocity to it).
     """
     dt = cfg.dt
     own = (labels[:, None] == match[None, :]) & (match[None, :] >= 0) & mask[:, None]  # (M, K)
@@ -579,11 +586,18 @@ def icp_velocity(cfg: PerceptionConfig, points, mask, labels, match, track_id, v
         det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
         step = jnp.stack([A[:, 1, 1] * b[:, 0] - A[:, 0, 1] * b[:, 1],
                           -A[:, 1, 0] * b[:, 0] + A[:, 0, 0] * b[:, 1]], axis=-1) / det[:, None]
-        return t + step, cnt
+        return t + step, cnt, A
 
     t0 = v_pred * dt
-    t, cnt = lax.fori_loop(0, cfg.icp_iterations, body, (t0, jnp.zeros(match.shape, jnp.float32)))
-    return t / dt, (match >= 0) & (cnt >= cfg.icp_min_points)
+    K = match.shape[0]
+    init = (t0, jnp.zeros((K,), jnp.float32), jnp.zeros((K, 2, 2), jnp.float32))
+    t, cnt, A = lax.fori_loop(0, cfg.icp_iterations, lambda i, c: body(i, c[:2]), init)
+    det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
+    inv = jnp.stack([jnp.stack([A[:, 1, 1], -A[:, 0, 1]], -1),
+                     jnp.stack([-A[:, 1, 0], A[:, 0, 0]], -1)], -2) / jnp.maximum(det, 1e-12)[:, None, None]
+    scale = jnp.float32(cfg.icp_velocity_noise**2) * 0.5 * jnp.maximum(cnt, 1.0)
+    cov = scale[:, None, None] * inv
+    return t / dt, (match >= 0) & (cnt >= cfg.icp_min_points), cov
 
 
 def associate(track_pos, track_alive, centres, centre_valid, gate: float):
@@ -632,8 +646,9 @@ def update_tracks(cfg: PerceptionConfig, tracks: Tracks, next_id, centres, centr
 
     Args:
       centres: ``(C, 2)`` cluster centres, world frame; ``centre_valid``, ``centre_static: (C,)``.
-      velocity_fn: optional ``(match (K,), v_pred (K, 2)) -> (velocity (K, 2), ok (K,))``, a
-        velocity measurement fused after the position update (step 8b).
+      velocity_fn: optional ``(match (K,), v_pred (K, 2)) -> (velocity (K, 2), ok (K,)[, cov
+        (K, 2, 2)])``, a velocity measurement fused after the position update (step 8b); without
+        ``cov`` its covariance is ``icp_velocity_noise^2 I``.
 
     Returns:
       ``(tracks, next_id, cluster_track (C,) int32 slot or -1, n_births, n_births_dropped)``.
@@ -646,9 +661,14 @@ def update_tracks(cfg: PerceptionConfig, tracks: Tracks, next_id, centres, centr
     z = centres[jnp.maximum(match, 0)]
     xu, Pu = jax.vmap(kalman_update, in_axes=(0, 0, 0, None))(xp, Pp, z, R)
     if velocity_fn is not None:
-        zv, v_ok = velocity_fn(match, xp[:, 2:])
-        Rv = jnp.float32(cfg.icp_velocity_noise**2) * jnp.eye(2, dtype=jnp.float32)
-        xv, Pv = jax.vmap(kalman_update_velocity, in_axes=(0, 0, 0, None))(xu, Pu, zv, Rv)
+        res = velocity_fn(match, xp[:, 2:])
+        zv, v_ok = res[0], res[1]
+        if len(res) > 2:  # per-track measurement covariance
+            Rv = res[2]
+        else:
+            Rv = jnp.broadcast_to(jnp.float32(cfg.icp_velocity_noise**2) * jnp.eye(2, dtype=jnp.float32),
+                                  (zv.shape[0], 2, 2))
+        xv, Pv = jax.vmap(kalman_update_velocity)(xu, Pu, zv, Rv)
         xu = jnp.where(v_ok[:, None], xv, xu)
         Pu = jnp.where(v_ok[:, None, None], Pv, Pu)
     x = jnp.where(matched[:, None], xu, xp)

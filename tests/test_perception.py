@@ -352,3 +352,44 @@ def test_registration_velocity_is_robust_to_the_viewpoint(obstacle_velocity):
     for icp in (1, 3):  # one iteration (the default) is nearly as good as three
         assert errs[icp] < 0.25
         assert errs[icp] < 0.6 * errs[0]
+
+
+def _icp_one_track(cfg, prev, cur, v_pred):
+    M = 64
+
+    def pad(x):
+        out = np.zeros((M, 2), np.float32)
+        out[: len(x)] = x
+        m = np.zeros(M, bool)
+        m[: len(x)] = True
+        return jnp.asarray(out), jnp.asarray(m)
+
+    p, pm = pad(cur)
+    q, qm = pad(prev)
+    labels = jnp.where(pm, 0, -1).astype(jnp.int32)
+    prev_id = jnp.where(qm, 7, -1).astype(jnp.int32)
+    return P.icp_velocity(cfg, p, pm, labels, jnp.array([0]), jnp.array([7]),
+                          jnp.asarray([v_pred], jnp.float32), q, qm, prev_id)
+
+
+def test_registration_covariance_follows_the_constrained_directions():
+    """A straight face (points on x = 5) sliding along itself: the registration constrains only
+    the normal (x) component, so its measurement covariance must be ``icp_velocity_noise^2`` in
+    x and much larger in y (the y estimate is just the prediction); an L-shaped corner
+    constrains both and gets about ``icp_velocity_noise^2`` in both (closed form of the docstring)."""
+    cfg = P.PerceptionConfig()
+    s2 = cfg.icp_velocity_noise**2
+    ys = np.linspace(-1.0, 1.0, 21)
+    face = np.stack([np.full_like(ys, 5.0), ys], 1)
+    v_true = np.array([-0.5, 1.0])
+    v, ok, cov = _icp_one_track(cfg, face, face + cfg.dt * v_true, (-0.5, 0.0))
+    v, cov = np.asarray(v)[0], np.asarray(cov)[0]
+    assert bool(np.asarray(ok)[0])
+    n = len(ys)
+    np.testing.assert_allclose(cov, s2 * (n / 2) * np.diag([1 / (n + cfg.icp_prior), 1 / cfg.icp_prior]), rtol=1e-4)
+    assert cov[1, 1] > 10 * cov[0, 0]
+    assert abs(v[0] - v_true[0]) < 0.05  # the observed normal component
+    corner = np.concatenate([face, np.stack([5.0 + (ys + 1.0) / 2, np.full_like(ys, 1.0)], 1)[1:]])
+    _, _, cov_c = _icp_one_track(cfg, corner, corner + cfg.dt * v_true, (0.0, 0.0))
+    ev = np.linalg.eigvalsh(np.asarray(cov_c)[0])
+    assert ev.max() < 2.0 * s2 and ev.min() > 0.5 * s2
