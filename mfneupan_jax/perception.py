@@ -162,7 +162,7 @@ class PerceptionConfig:
     gate: float = 1.0
     max_misses: int = 3
     min_hits: int = 3
-    process_noise: float = 3.0
+    process_noise: float = 1.0
     measurement_noise: float = 0.2
     initial_velocity_std: float = 2.0
     alpha: float = 0.7

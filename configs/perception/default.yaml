@@ -19,7 +19,7 @@ min_pts: 3
 gate: 1.0                 # association gate (m)
 max_misses: 3
 min_hits: 3
-process_noise: 3.0        # Kalman white-acceleration std (m/s^2); RVO movers turn abruptly (1.0: velocity RMSE +9 %, see planner/mfneupan.yaml)
+process_noise: 1.0        # Kalman white-acceleration std (m/s^2); 3.0 measured worse in closed loop (planner/mfneupan.yaml)
 measurement_noise: 0.2    # Kalman centre measurement std (m): centroids of partial views slide
 initial_velocity_std: 2.0
 alpha: 0.7                # exponential velocity smoothing (the paper's)

@@ -11,20 +11,21 @@
 #   prediction=constant_velocity, mode=time_indexed:   dyna_obs 7/3/0   dyna_non_obs 5/5/0
 #   planner=neupan (single frame):                     dyna_obs 6/3/1   dyna_non_obs 3/7/0
 # time_indexed: prediction sources get step index 0 (current pose only), virtual point j step j.
-# Re-measured at deb6a8c + the anisotropic registration covariance (perception.py), seeds 0-9
-# (convex_obs/corridor/pf_obs: 1 episode), success/collision/timeout:
-#                                   dyna_obs  dyna_non_obs  non_obs  convex  corridor  pf_obs
-#   before (process_noise 1.0, stall_d_max 0.3, isotropic R_v; results/final):
-#                                   9/1/0     8/2/0         8/0/2    0/1/0   1/0/0     1/0/0
-#   process_noise 3.0, stall_d_max 0.3: 9/1/0 8/2/0         6/0/4
-#   process_noise 3.0, stall_d_max 0.6 (default):
-#                                   10/0/0    9/1/0         7/0/3    1/0/0   1/0/0     1/0/0
-#   same with isotropic R_v (deb6a8c perception): 10/0/0  8/2/0
-#   same with icp_iterations=0:     8/2/0     7/3/0         9/0/1
-#   same with stall_d_max 1.0:      7/1/2     9/1/0
-# Outcomes flip seed by seed with small changes (chaotic RVO crowds): differences of one
-# episode are within noise. dyna_non_obs seed 5 collides with every setting tried (and with
-# neupan / neupan_gtvel): the robot is pinned by a mover while reversing at max_reverse_speed.
+# Re-measured with the anisotropic registration covariance (perception.py), seeds 0-9
+# (convex_obs/corridor/pf_obs: 1 episode), success/collision/timeout, two planner versions:
+#   planner at deb6a8c:             dyna_obs  dyna_non_obs  non_obs  convex  corridor  pf_obs
+#     before (isotropic R_v, stall_d_max 0.3; results/final): 9/1/0  8/2/0  8/0/2  0/1/0  1/0/0  1/0/0
+#     process_noise 3.0, stall_d_max 0.6:                    10/0/0  9/1/0  7/0/3  1/0/0  1/0/0  1/0/0
+#     process_noise 3.0, stall_d_max 0.3:                     9/1/0  8/2/0  6/0/4
+#     process_noise 3.0, stall_d_max 0.6, isotropic R_v:     10/0/0  8/2/0
+#   planner at c079ae5 (NRMP early exit, DUNE preselection):
+#     before (isotropic R_v, process_noise 1.0, stall_d_max 0.3): 10/0/0  8/2/0  9/0/1  0/0/1  1/0/0  0/0/1
+#     process_noise 1.0, stall_d_max 0.6 (default):            9/0/1  9/1/0  9/0/1  1/0/0  1/0/0  1/0/0
+#     process_noise 3.0, stall_d_max 0.6:                      8/2/0  5/5/0  9/0/1  1/0/0  1/0/0  0/1/0
+#     process_noise 1.0, stall_d_max 0.3:                             7/3/0
+# Outcomes flip seed by seed with small changes (chaotic RVO crowds; the planner version alone
+# moves dyna_non_obs by 3 episodes): differences of one or two episodes are within noise.
+# dyna_non_obs seed 5 collides with every setting tried (and with neupan / neupan_gtvel).
 defaults:
   - neupan
   - /perception@perception: default
@@ -32,7 +33,7 @@ defaults:
   - _self_
 seed: 0                   # prediction key
 # Stall relaxation of d_max only down to 0.6 m (neupan: 0.3): squeezing to 0.3 m among movers
-# collided in dyna_obs (table above)
+# measured more collisions among movers (table above)
 stall_d_max: 0.6
 multiframe:               # mfneupan_jax.multiframe.MultiFrameConfig
   mode: union             # union (the paper) | time_indexed
