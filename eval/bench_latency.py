@@ -66,11 +66,17 @@ def _time(fn, repeats: int, warmup: int) -> dict:
 
 
 def scene(num_points: int, seed: int = 0):
-    """A straight 30 m route along +x and ``num_points`` obstacle points in clusters ahead of it."""
+    """A straight 30 m route along +x and ``num_points`` obstacle points in clusters beside it.
+
+    Five clusters alternate left and right of the route (centres 2.2-2.6 m off it), close enough
+    that the obstacle rows are active while the robot drives past them.
+    """
     rng = np.random.default_rng(seed)
     waypoints = np.array([[0.0, 0.0, 0.0], [30.0, 0.0, 0.0]])
-    centres = rng.uniform([3.0, -4.0], [10.0, 4.0], size=(max(1, num_points // 20), 2))
-    pts = centres[rng.integers(0, len(centres), num_points)] + rng.normal(0, 0.3, (num_points, 2))
+    k = 5
+    side = np.where(np.arange(k) % 2 == 0, 1.0, -1.0)
+    centres = np.stack([5.0 + 4.0 * np.arange(k), side * rng.uniform(2.2, 2.6, k)], axis=1)
+    pts = centres[np.arange(num_points) % k] + rng.normal(0, 0.3, (num_points, 2))
     return waypoints, pts
 
 

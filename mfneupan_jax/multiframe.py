@@ -299,9 +299,11 @@ def bench_perception(
 # ----------------------------------------------------------------------------- controller
 
 
-def _mf_planner_step(pparams, plcfg, pcfg, qcfg, mcfg, pstate, plstate, key, cloud, cmask, pose):
+def _mf_planner_step(leaves, treedef, plcfg, pcfg, qcfg, mcfg, pstate, plstate, key, cloud, cmask,
+                     pose):
     from mfneupan_jax import planner as planner_lib  # noqa: PLC0415
 
+    pparams = jax.tree.unflatten(treedef, leaves)  # flat: see planner._step_flat_jit
     pstate, key, mf, per, pred = perceive_predict(pcfg, qcfg, mcfg, pstate, key, cloud, cmask, pose)
     # virtual points already sit at future positions: the planner does not move them again
     vel = jnp.where((mf.source == 2)[:, None], 0.0, mf.velocities) if mcfg.planner_velocities else None
@@ -310,7 +312,7 @@ def _mf_planner_step(pparams, plcfg, pcfg, qcfg, mcfg, pstate, plstate, key, clo
     return out, pstate, key, mf, per
 
 
-_mf_planner_step_jit = jax.jit(_mf_planner_step, static_argnums=(1, 2, 3, 4))
+_mf_planner_step_jit = jax.jit(_mf_planner_step, static_argnums=(1, 2, 3, 4, 5))
 
 
 def _check_pose(pose) -> np.ndarray:
@@ -431,9 +433,9 @@ class MfNeuPAN:
         if self.planner.state is None:
             self.planner.reset(pose)
         out, self.perception_state, self.key, mf, per = _mf_planner_step_jit(
-            self.planner.params, self.planner.cfg, self.perception_cfg, self.prediction_cfg,
+            *self.planner.flat_params, self.planner.cfg, self.perception_cfg, self.prediction_cfg,
             self.multiframe_cfg, self.perception_state, self.planner.state, self.key,
-            jnp.asarray(pts), jnp.asarray(m), jnp.asarray(pose, jnp.float32),
+            np.asarray(pts), np.asarray(m), np.asarray(pose, np.float32),
         )
         self.planner.state = out.state
         per_np = jax.tree.map(np.asarray, per)

@@ -332,8 +332,11 @@ def _rot(theta):
 
 
 def _pairwise_sq(points):
-    diff = points[:, None, :] - points[None, :, :]
-    return jnp.sum(diff * diff, axis=-1)
+    """``(N, N)`` squared distances, written per coordinate: a ``sum`` over the size-2 axis
+    becomes a reduction fusion that is several times slower on CPU than the elementwise form."""
+    dx = points[:, None, 0] - points[None, :, 0]
+    dy = points[:, None, 1] - points[None, :, 1]
+    return dx * dx + dy * dy
 
 
 def preprocess(cfg: PerceptionConfig, cloud, cloud_mask, pose):
@@ -607,8 +610,9 @@ def associate(track_pos, track_alive, centres, centre_valid, gate: float):
       ``match: (K,) int32`` cluster index per track, -1 unmatched.
     """
     K, C = track_pos.shape[0], centres.shape[0]
-    diff = track_pos[:, None, :] - centres[None, :, :]
-    d = jnp.sqrt(jnp.sum(diff * diff, axis=-1))
+    dx = track_pos[:, None, 0] - centres[None, :, 0]
+    dy = track_pos[:, None, 1] - centres[None, :, 1]
+    d = jnp.sqrt(dx * dx + dy * dy)
     ok = track_alive[:, None] & centre_valid[None, :] & (d <= gate)
     cost = jnp.where(ok, d, jnp.inf)
 

@@ -516,8 +516,13 @@ def _detour_offset(
         poses = jax.vmap(lambda o: _shift_reference(ref.s_ref, o))(offs)  # (C, T+1, 3)
         C, T1 = poses.shape[0], poses.shape[1]
         flat = poses.reshape(C * T1, 3)
-        q = _to_robot_frame(jnp.broadcast_to(pts[None], (C * T1,) + pts.shape), flat)
-        sd = jnp.max(q @ dune.G.T - dune.h[None, None, :], axis=-1)  # (C T1, N) lower bound
+        # Edge margins G_k R^T (o - p) - h_k = n_k . o - (n_k . p + h_k) with the world-frame
+        # normals n_k = R G_k^T: one (C T1 E, 2) x (2, N) product instead of a transform per pair.
+        normals = jnp.einsum("cij,kj->cki", rotation(flat[:, 2]), dune.G)  # (C T1, E, 2)
+        offset_k = jnp.einsum("cki,ci->ck", normals, flat[:, :2]) + dune.h[None, :]
+        E = dune.G.shape[0]
+        margins = (normals.reshape(-1, 2) @ pts.T).reshape(C * T1, E, -1) - offset_k[..., None]
+        sd = jnp.max(margins, axis=1)  # (C T1, N) lower bound of the distance
         sd = jnp.where(valid[None, :], sd, jnp.inf)
         clear = jnp.min(sd.reshape(C, T1 * pts.shape[0]), axis=-1)  # (C,)
         free = clear >= cfg.detour_clearance
@@ -807,6 +812,22 @@ step_jit = jax.jit(step, static_argnums=(1,))
 """``jax.jit(step)`` with ``cfg`` static (one compile per config and input size)."""
 
 
+def _step_flat(leaves, treedef, cfg, *args):
+    return step(jax.tree.unflatten(treedef, leaves), cfg, *args)
+
+
+# The convenience classes pass the parameters as a flat list of arrays: flattening the DUNE
+# weights' nnx.State (and putting Python-float weights on the device) on every call costs more
+# than the rest of the argument handling.
+_step_flat_jit = jax.jit(_step_flat, static_argnums=(1, 2))
+
+
+def flatten_params(params: PlannerParams):
+    """``(leaves, treedef)`` of ``params`` with every leaf a jax array (see ``_step_flat_jit``)."""
+    leaves, treedef = jax.tree.flatten(params)
+    return [jnp.asarray(x) for x in leaves], treedef
+
+
 # --------------------------------------------------------------------------------------------
 # Convenience class for scripts
 # --------------------------------------------------------------------------------------------
@@ -863,6 +884,16 @@ class Planner:
         self.params = PlannerParams(weights=weights or PlannerWeights(), dune=dune)
         self.path: path_lib.RefPath | None = None
         self.state: PlannerState | None = None
+
+    @property
+    def params(self) -> PlannerParams:
+        """Weights and DUNE (assignable; the flat copy the jitted step takes is kept in sync)."""
+        return self._params
+
+    @params.setter
+    def params(self, value: PlannerParams) -> None:
+        self._params = value
+        self.flat_params = flatten_params(value)
 
     @classmethod
     def from_dict(
@@ -990,8 +1021,8 @@ class Planner:
             S[:k] = take(sidx)
         if self.state is None:
             self.reset(pose)
-        out = step_jit(
-            self.params, cfg, self.state, np.asarray(pose, np.float32), P, M, V, W, S
+        out = _step_flat_jit(
+            *self.flat_params, cfg, self.state, np.asarray(pose, np.float32), P, M, V, W, S
         )
         self.state = out.state
         return out

@@ -213,7 +213,7 @@ def test_no_recompile_when_point_count_changes(dune):
     planner = pl.Planner(dune=dune)
     planner.set_path([[5.0, 0.0, 0.0]], pose=[0.0, 0.0, 0.0])
     planner.step([0, 0, 0], np.array([[3.0, 2.0]]))
-    size = pl.step_jit._cache_size()
+    size = pl._step_flat_jit._cache_size()
     rng = np.random.default_rng(1)
     for n in (0, 7, 150, 700):
         planner.step([0.1, 0, 0], rng.uniform(2, 8, (n, 2)))
@@ -221,7 +221,7 @@ def test_no_recompile_when_point_count_changes(dune):
     planner.step([0.1, 0, 0], [[3.0, 2.0]], velocities=[[0.5, 0.0]], point_weights=[2.0],
                  step_index=[-1])
     planner.step([0.1, 0, 0], [[3.0, 2.0]], velocities=[[0.5, 0.0]])
-    assert pl.step_jit._cache_size() == size
+    assert pl._step_flat_jit._cache_size() == size
 
 
 def test_downsampling_and_step_index(params):
