@@ -7,9 +7,9 @@ Measured after warm-up with XLA and BLAS on one CPU thread (set below before jax
 an explicit environment setting wins):
   planner_step_ms    one ``Planner.step`` call (numpy in, action out) with ``num_points`` obstacle points
   pure_step_ms       the jitted pure ``planner.step`` alone (no Python padding/validation)
-  dune_forward_ms    median ms of DUNE on the batch of one PAN iteration: (T+1, C, 2), the C =
-                     dune_candidate_factor * nrmp_max_num candidates per step (``dune_forward_points``;
-                     ``dune_forward_ms_stats``: median, p95)
+  dune_forward_ms    median ms of DUNE on the batch of one PAN iteration: (T+1, C, 2) with C =
+                     dune_max_num, or dune_candidate_factor * nrmp_max_num candidates when that is set
+                     (``dune_forward_points``; ``dune_forward_ms_stats``: median, p95)
   nrmp_solve_ms      median ms of one NRMP solve at the planner's sizes, warm-started like the
                      planner (``nrmp_solve_ms_stats``, ``nrmp_iterations``); ``nrmp_solve_cold_ms``
                      the same problem from a cold start

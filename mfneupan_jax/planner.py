@@ -26,11 +26,11 @@ One control step (:func:`step`)
    nominal controls; the nominal states are their rollout through the nonlinear unicycle from the
    current pose. The ADMM state is shifted the same way.
 4. *PAN*, at most ``iter_num`` iterations (``lax.while_loop``): move each point to ``o + t dt v`` for
-   ``t = 0..T``, transform to the robot frame at ``s_bar_t``, rank them per step by the exact
-   polygon clearance (:func:`mfneupan_jax.dune.polygon_clearance`, ``O(E)`` a point) and run
-   DUNE on the ``(T+1, C, 2)`` batch of the ``C = dune_candidate_factor * K`` nearest per step
-   (``dune_candidate_factor = 0``: the whole ``(T+1, N_d, 2)`` batch; DUNE's estimate is within
-   millimetres of the clearance, so the selection below is the same, at a fraction of the network
+   ``t = 0..T``, transform to the robot frame at ``s_bar_t`` and run DUNE on the whole
+   ``(T+1, N_d, 2)`` batch (with ``dune_candidate_factor = c > 0``: rank the points per step by
+   the exact polygon clearance, :func:`mfneupan_jax.dune.polygon_clearance`, ``O(E)`` a point,
+   and run DUNE on the ``(T+1, c K, 2)`` batch of the nearest only; DUNE's estimate is within
+   millimetres of the clearance, so the selection below is the same at a fraction of the network
    cost); for ``t = 1..T`` keep the ``K`` points of smallest estimated distance
    (``lax.top_k``; invalid points have distance ``+inf`` and are masked), with
    ``lambda = -R(th_bar_t) G^T mu``, ``mu^T h`` and the heading sensitivity
@@ -151,8 +151,9 @@ class PlannerConfig:
       max_accel: ``[a_v, a_w]``; per-step rate limit ``max_accel * dt``.
       dune_max_num: ``N_d``, points kept for DUNE (uniform downsampling beyond).
       nrmp_max_num: ``K``, points per horizon step in NRMP.
-      dune_candidate_factor: DUNE runs, per horizon step, on the ``dune_candidate_factor * K``
-        points nearest by the exact polygon clearance (capped at ``N_d``); ``0``: on all ``N_d``.
+      dune_candidate_factor: ``0`` (default): DUNE runs on all ``N_d`` points of every horizon
+        step; ``c > 0``: only on the ``c * K`` nearest by the exact polygon clearance (capped at
+        ``N_d``), the same selection at a fraction of the network cost (see step 4 below).
       max_input_points: ``N``, static padded input size of :class:`Planner` (more are decimated).
       iter_num: PAN iterations (static).
       iter_threshold: early stop when the nominal moves less than this (see module docstring).
@@ -181,7 +182,7 @@ class PlannerConfig:
     max_accel: tuple[float, float] = (8.0, 3.0)
     dune_max_num: int = 100
     nrmp_max_num: int = 10
-    dune_candidate_factor: int = 2
+    dune_candidate_factor: int = 0
     max_input_points: int = 512
     iter_num: int = 2
     iter_threshold: float = 0.1

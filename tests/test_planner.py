@@ -239,8 +239,10 @@ def test_downsampling_and_step_index(params):
 
 def test_dune_candidates_give_the_full_batch_result(params):
     """DUNE on the ``dune_candidate_factor * K`` nearest points per step (by exact clearance)
-    plans like DUNE on all ``N_d`` points: same selection, so the same NRMP problems."""
-    full = pl.PlannerConfig(dune_candidate_factor=0)
+    plans like DUNE on all ``N_d`` points (the default): same selection, same NRMP problems."""
+    assert CFG.dune_candidate_factor == 0
+    cand = pl.PlannerConfig(dune_candidate_factor=2)
+    full = CFG
     path = pl.make_path(CFG, [[0, 0, 0], [12, 0, 0]])
     rng = np.random.default_rng(11)
     for trial in range(4):
@@ -252,7 +254,7 @@ def test_dune_candidates_give_the_full_batch_result(params):
                               rng.normal([4.0, 0.3], 0.4, (40, 2))]).astype(np.float32)
         pts = pts[np.hypot(pts[:, 0] - pose[0], pts[:, 1] - pose[1]) > 1.8]
         args = (pose,) + _padded(pts)
-        a = pl.step_jit(params, CFG, state, *args)
+        a = pl.step_jit(params, cand, state, *args)
         b = pl.step_jit(params, full, state, *args)
         assert int(a.stats.pan_iterations) == int(b.stats.pan_iterations), trial
         np.testing.assert_allclose(float(a.min_distance), float(b.min_distance), atol=1e-5)

@@ -9,6 +9,7 @@ max_reverse_speed: 0.3      # the lidar sees only the front: reversing stays slo
 max_accel: [8.0, 3.0]
 dune_max_num: 100
 nrmp_max_num: 10
+dune_candidate_factor: 0     # 0: DUNE on all dune_max_num points per step; c > 0: on the c*K nearest (same selection, faster)
 max_input_points: 512
 iter_num: 2
 iter_threshold: 0.1
