@@ -113,6 +113,9 @@ class NRMPConfig:
       polish_tol: tolerance (scaled space) for accepting the polished solution.
       early_exit: polish after every stage and skip the remaining stages once a polished
         solution is accepted (``False``: polish once, after the last stage).
+      polish_fixed_point: accept a polished point only if its active set is a fixed point of
+        the active-set update (else the tolerance alone could accept a wrong row in a weakly
+        curved direction).
     """
 
     horizon: int = 10
