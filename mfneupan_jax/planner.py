@@ -653,7 +653,7 @@ def step(
             q = jnp.take_along_axis(q, cand[..., None], axis=1)
             c_valid = neg_rank > -jnp.inf
         else:
-            cand = jnp.broadcast_to(jnp.arange(n_d, dtype=jnp.int32)[None], (T + 1, n_d))
+            cand = None  # the candidates are the N_d points themselves
             c_valid = step_valid
         mu = dune_mu(dune, q)  # (T+1, n_c, E)
         dist = jnp.sum(mu * (q @ dune.G.T - dune.h[None, None, :]), axis=-1)
@@ -669,7 +669,7 @@ def step(
         sel_mask = jnp.isfinite(neg)
         gather = lambda a: jnp.take_along_axis(a, sel.reshape(sel.shape + (1,) * (a.ndim - 2)), axis=1)  # noqa: E731
         mu, lam_th, cand = mu
-        orig = jnp.take_along_axis(cand[1:], sel, axis=1)  # (T, k_sel) indices into N_d
+        orig = sel if cand is None else jnp.take_along_axis(cand[1:], sel, axis=1)  # into N_d
         o = jnp.take_along_axis(world[1:], orig[..., None], axis=1)  # (T, k, 2)
         m = gather(mu[1:])  # (T, k, E)
         g = jnp.take_along_axis(lam_th[1:], sel, axis=1)
@@ -1009,8 +1009,7 @@ class Planner:
         P = np.zeros((m, 2), np.float32)
         M = np.zeros((m,), bool)
         P[:k], M[:k] = pts, True
-        defaults = self._defaults()
-        V, W, S = defaults
+        V, W, S = self._defaults()
         if vel is not None:
             V = np.zeros((m, 2), np.float32)
             V[:k] = take(vel)
