@@ -218,6 +218,11 @@ class PlannerConfig:
     detour_step: float = 0.25
     detour_clearance: float = 0.3
     los_lookahead: float = 2.0
+    guard_horizon: int = 0
+    guard_threshold: float = 0.2
+    guard_speeds: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0)
+    guard_turns: int = 5
+    guard_slack: float = 0.1
 
     def __post_init__(self):
         if self.receding < 1 or self.step_time <= 0:
@@ -248,6 +253,14 @@ class PlannerConfig:
             raise ValueError(f"los_lookahead must be > 0, got {self.los_lookahead}")
         if self.stall_d_max < 0:
             raise ValueError(f"stall_d_max must be >= 0, got {self.stall_d_max}")
+        if not 0 <= self.guard_horizon <= self.receding:
+            raise ValueError(f"guard_horizon must lie in [0, receding], got {self.guard_horizon}")
+        if self.guard_horizon and (self.guard_turns < 1 or self.guard_threshold < 0
+                                   or self.guard_slack < 0 or not self.guard_speeds):
+            raise ValueError("guard: guard_turns >= 1, guard_threshold, guard_slack >= 0 and "
+                             "at least one guard speed needed")
+        if any(not -self.max_speed[0] <= v <= self.speed_limit for v in self.guard_speeds):
+            raise ValueError("guard_speeds must lie in [-max_speed[0], speed limit]")
         self.nrmp_config  # validates the solver options
 
     @property
@@ -480,6 +493,29 @@ def _min_clearance(dune: DuneParams, poses, pts, valid):
     dist = jnp.sum(mu * (q @ dune.G.T - dune.h[None, None, :]), axis=-1)
     dist = jnp.where(valid[None, :] & jnp.isfinite(dist), dist, jnp.inf)
     return jnp.min(dist, axis=-1)
+
+
+def _guard_controls(cfg: PlannerConfig, dtype):
+    """The guard's constant controls: ``{-max_reverse_speed} + guard_speeds`` x ``guard_turns``
+    turn rates evenly in ``[-w_clip, w_clip]`` -> ``(C, 2)``."""
+    speeds = sorted({-float(cfg.max_reverse_speed), *map(float, cfg.guard_speeds)})
+    n = cfg.guard_turns
+    turns = [0.0] if n == 1 else [cfg.w_clip * (2.0 * i / (n - 1) - 1.0) for i in range(n)]
+    return jnp.asarray([[v, w] for v in speeds for w in turns], dtype)
+
+
+def _lookahead_clearance(cfg: PlannerConfig, dune: DuneParams, traj, world, step_valid):
+    """Guard score of trajectories ``traj: (C, T+1, 3)``: ``min_t`` over steps ``1..K`` of the exact
+    clearance of the robot polygon at ``traj[:, t]`` to the points valid at step ``t``
+    (``world[t]``, moved by ``t dt v``) plus ``guard_slack t dt`` -> ``(C,)``."""
+    K = cfg.guard_horizon
+    R = rotation(traj[:, 1:K + 1, 2])  # (C, K, 2, 2)
+    rel = world[None, 1:K + 1] - traj[:, 1:K + 1, None, :2]  # (C, K, N, 2)
+    q = jnp.einsum("ctji,ctnj->ctni", R, rel)
+    d = polygon_clearance(q, dune.G, dune.h)
+    d = jnp.where(step_valid[None, 1:K + 1], d, jnp.inf)
+    slack = cfg.guard_slack * cfg.step_time * jnp.arange(1, K + 1, dtype=d.dtype)
+    return jnp.min(jnp.min(d, axis=-1) + slack[None], axis=-1)
 
 
 def _shift_reference(s_ref, offset):
@@ -760,17 +796,51 @@ def step(
         choice = jnp.where(ok, 0, best)
         return cands[choice], choice > 0, choice == cands.shape[0] - 1
 
-    action, escaped, stop_now = lax.cond(
-        danger & ~is_arrived, escape, lambda a: (a, jnp.array(False), jnp.array(False)), action
-    )
+    u_next = sol.u
+    if cfg.guard_horizon > 0:
+        # Guard ("Stop / escape policy"): the executed plan checked over the next guard_horizon
+        # steps against the points moved by t dt v; a plan that comes closer than
+        # guard_threshold is replaced by the best of a grid of constant controls.
+        Kg = cfg.guard_horizon
+        u_plan = jnp.concatenate([action[None], sol.u[1:]], axis=0)
+        plan_clear = _lookahead_clearance(
+            cfg, dune, rollout(pose, u_plan, dt)[None], world, step_valid)[0]
+        danger = (min_distance < thr) | (plan_clear < cfg.guard_threshold)
+
+        def guard(args):
+            action, u_plan = args
+            cands = _guard_controls(cfg, dtype)  # (C, 2)
+            u_c = jnp.broadcast_to(cands[:, None, :], (cands.shape[0], T, 2))
+            u_all = jnp.concatenate([u_plan[None], u_c], axis=0)  # (1 + C, T, 2)
+            traj = jax.vmap(rollout, in_axes=(None, 0, None))(pose, u_all, dt)
+            clear = _lookahead_clearance(cfg, dune, traj, world, step_valid)  # (1 + C,)
+            # Among plans that keep guard_threshold: the one ending nearest the reference;
+            # otherwise the largest clearance.
+            gap = jnp.linalg.norm(traj[:, Kg, :2] - ref.s_ref[Kg, :2], axis=-1)
+            safe = clear >= cfg.guard_threshold
+            score = jnp.where(safe, cfg.guard_threshold - 1e-3 * gap, clear)
+            choice = jnp.argmax(score)
+            chosen = u_all[choice]
+            stop = (choice > 0) & jnp.all(chosen[0] == 0.0)
+            return chosen[0], choice > 0, stop, chosen
+
+        action, escaped, stop_now, u_next = lax.cond(
+            danger & ~is_arrived, guard,
+            lambda args: (args[0], jnp.array(False), jnp.array(False), sol.u), (action, u_plan)
+        )
+    else:
+        action, escaped, stop_now = lax.cond(
+            danger & ~is_arrived, escape, lambda a: (a, jnp.array(False), jnp.array(False)),
+            action
+        )
     action = jnp.where(is_arrived, jnp.zeros_like(action), action)
     stopped = is_arrived | stop_now
 
     new_state = PlannerState(
         path=state.path,
         progress=ref.progress,
-        u_bar=sol.u,
-        s_bar=s_opt,
+        u_bar=u_next,
+        s_bar=s_opt if cfg.guard_horizon == 0 else rollout(pose, u_next, dt),
         warm=sol.warm,
         last_action=action,
         step_count=state.step_count + 1,
