@@ -58,6 +58,19 @@ robot in front of movers and deadlocks in static worlds):
   plans again from scratch: there is no latched freeze. (The one-step check matters because the
   NRMP obstacle rows depend on the position only: turning in place can swing a corner of the
   rectangle into an obstacle.)
+* Guard (``guard_horizon = K > 0``; off by default, on in ``planner=mfneupan``): the one-step
+  check above cannot see a mover that will arrive within the next second, nor can NRMP, linearized
+  about a robot at rest, express "turn, then drive away"; among movers faster than
+  ``max_reverse_speed`` a stalled robot was run over. With the guard, the executed plan (the
+  action, then the NRMP controls) is rolled out over ``K`` steps and scored by
+  ``min_t (clearance_t + guard_slack t dt)``, the exact polygon clearance to the points valid at
+  step ``t`` moved by ``t dt v``. If that score is below ``guard_threshold`` (or the current
+  clearance below ``collision_threshold``), it is replaced by the best constant control of the
+  grid ``{-max_reverse_speed} + guard_speeds`` x ``guard_turns`` turn rates in ``[-w_clip,
+  w_clip]``: among those scoring at least ``guard_threshold`` the one ending nearest the reference
+  at step ``K``, otherwise the highest score. Guard speeds may reverse faster than
+  ``max_reverse_speed`` (only here, checked against the remembered points behind). The chosen
+  constant control becomes the next warm start. The guard replaces the escape candidates above.
 * Otherwise the post-processed NRMP action. Reversing is limited to ``max_reverse_speed`` (the NRMP
   lower speed bound, default 0.3 m/s), far below the forward limit, because the lidar does not see
   behind.
@@ -169,6 +182,13 @@ class PlannerConfig:
       v_filter: low-pass coefficient ``a`` on ``v`` in ``[0, 1)``; 0 disables.
       w_clip: ``|w|`` clip of the output (rad/s).
       nrmp_*: solver options of :class:`mfneupan_jax.nrmp.NRMPConfig` (same defaults).
+      guard_horizon: steps ``K`` of the guard's look-ahead (0 disables it; ``<= receding``).
+      guard_threshold: look-ahead score (m) below which the guard replaces the plan.
+      guard_speeds: speeds (m/s) of the guard's constant controls, besides
+        ``-max_reverse_speed``; within ``[-max_speed[0], speed_limit]``.
+      guard_turns: number of turn rates, evenly spaced in ``[-w_clip, w_clip]``.
+      guard_slack: allowance (m/s) added to the clearance per second of look-ahead (later steps
+        are replanned before they happen).
       heading_sensitivity: also pass NRMP ``lam_th = d(estimate)/d(th)`` (when its problem has
         that field), so the obstacle rows see that turning moves the robot's edges; without it an
         obstacle within the span of the flat front is a local minimum (see module docstring).
@@ -340,7 +360,7 @@ class PlannerStats(NamedTuple):
     restart: jax.Array  # bool, the warm start was discarded (stall restart)
     offset: jax.Array  # lateral offset of the reference (detour), m
     d_max: jax.Array  # safety margin d_max used by NRMP this step (relaxed while stalled)
-    escape: jax.Array  # bool, the NRMP action was replaced by an escape candidate
+    escape: jax.Array  # bool, the NRMP action was replaced by an escape / guard candidate
     progress: jax.Array  # arc length along the route
     remaining: jax.Array  # remaining arc length
     dist_to_end: jax.Array  # distance to the route end
@@ -505,17 +525,17 @@ def _guard_controls(cfg: PlannerConfig, dtype):
 
 
 def _lookahead_clearance(cfg: PlannerConfig, dune: DuneParams, traj, world, step_valid):
-    """Guard score of trajectories ``traj: (C, T+1, 3)``: ``min_t`` over steps ``1..K`` of the exact
-    clearance of the robot polygon at ``traj[:, t]`` to the points valid at step ``t``
+    """Guard score of trajectories ``traj: (C, T+1, 3)``: ``min_t`` over steps ``1..K`` of the
+    exact clearance of the robot polygon at ``traj[:, t]`` to the points valid at step ``t``
     (``world[t]``, moved by ``t dt v``) plus ``guard_slack t dt`` -> ``(C,)``."""
     K = cfg.guard_horizon
     R = rotation(traj[:, 1:K + 1, 2])  # (C, K, 2, 2)
     rel = world[None, 1:K + 1] - traj[:, 1:K + 1, None, :2]  # (C, K, N, 2)
     q = jnp.einsum("ctji,ctnj->ctni", R, rel)
     d = polygon_clearance(q, dune.G, dune.h)
-    d = jnp.where(step_valid[None, 1:K + 1], d, jnp.inf)
+    d = jnp.min(jnp.where(step_valid[None, 1:K + 1], d, jnp.inf), axis=-1)  # (C, K)
     slack = cfg.guard_slack * cfg.step_time * jnp.arange(1, K + 1, dtype=d.dtype)
-    return jnp.min(jnp.min(d, axis=-1) + slack[None], axis=-1)
+    return jnp.min(d + slack[None], axis=-1)
 
 
 def _shift_reference(s_ref, offset):
@@ -816,7 +836,7 @@ def step(
             clear = _lookahead_clearance(cfg, dune, traj, world, step_valid)  # (1 + C,)
             # Among plans that keep guard_threshold: the one ending nearest the reference;
             # otherwise the largest clearance.
-            gap = jnp.linalg.norm(traj[:, Kg, :2] - ref.s_ref[Kg, :2], axis=-1)
+            gap = jnp.linalg.norm(traj[:, Kg, :2] - ref.s_ref[Kg, :2][None], axis=-1)
             safe = clear >= cfg.guard_threshold
             score = jnp.where(safe, cfg.guard_threshold - 1e-3 * gap, clear)
             choice = jnp.argmax(score)

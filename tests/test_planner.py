@@ -349,3 +349,76 @@ def test_speed_limit_ref_speed_margin(dune):
     assert bool(out.arrived)
     assert actions[:, 0].max() <= CFG.speed_limit + 1e-5
     assert clear.min() > 0.0
+
+
+# ---------------------------------------------------------------------------------- guard
+
+
+def test_guard_controls_grid():
+    cfg = pl.PlannerConfig(guard_horizon=10, guard_speeds=(1.0, -1.0, 0.0), guard_turns=3)
+    u = np.asarray(pl._guard_controls(cfg, jnp.float32))
+    speeds = sorted({-CFG.max_reverse_speed, -1.0, 0.0, 1.0})
+    expect = [[v, w] for v in speeds for w in (-cfg.w_clip, 0.0, cfg.w_clip)]
+    np.testing.assert_allclose(u, expect, atol=1e-6)
+    with pytest.raises(ValueError, match="guard_horizon"):
+        pl.PlannerConfig(guard_horizon=CFG.receding + 1)
+    with pytest.raises(ValueError, match="guard_speeds"):
+        pl.PlannerConfig(guard_horizon=5, guard_speeds=(0.0, CFG.speed_limit + 1.0))
+
+
+def test_guard_lookahead_clearance_is_exact(dune):
+    """The guard's score against a brute-force numpy reference: the exact point-to-polygon
+    distance at each pose, points moved by t dt v, per-step validity, plus the time slack."""
+    rng = np.random.default_rng(3)
+    cfg = pl.PlannerConfig(guard_horizon=6, guard_slack=0.2)
+    T, dt = cfg.receding, cfg.step_time
+    u = np.stack([rng.uniform(-0.3, 2.0, (4, T)), rng.uniform(-2, 2, (4, T))], axis=-1)
+    traj = np.stack([np.asarray(pl.rollout(jnp.zeros(3), jnp.asarray(ui), dt)) for ui in u])
+    ang = rng.uniform(0, 2 * np.pi, 9)
+    pts = np.stack([4.0 * np.cos(ang), 4.0 * np.sin(ang)], axis=1) * rng.uniform(1.0, 1.5, (9, 1))
+    vel = rng.uniform(-1.5, 1.5, (9, 2))
+    world = pts[None] + (np.arange(T + 1) * dt)[:, None, None] * vel[None]
+    valid = rng.random((T + 1, 9)) > 0.3
+    valid[:, 0] = True
+    score = pl._lookahead_clearance(
+        cfg, dune, jnp.asarray(traj, jnp.float32), jnp.asarray(world, jnp.float32), jnp.asarray(valid))
+    for c in range(4):
+        per_step = [
+            _true_clearance(traj[c, t], world[t][valid[t]]) for t in range(1, cfg.guard_horizon + 1)
+        ]
+        slack = cfg.guard_slack * dt * np.arange(1, cfg.guard_horizon + 1)
+        assert float(score[c]) == pytest.approx(min(np.asarray(per_step) + slack), abs=1e-4)
+
+
+def _corridor_run(dune, cfg, mover_speed, steps=80):
+    """A 3.2 m corridor (the robot is 2 m wide) and a disc (radius 0.5 m) coming head-on along it;
+    true point velocities are given. Returns the minimum true clearance to the disc and walls."""
+    xs = np.arange(-15.0, 30.0, 0.25)
+    walls = np.concatenate([np.stack([xs, np.full_like(xs, s)], 1) for s in (1.6, -1.6)])
+    ang = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+    disc = 0.5 * np.stack([np.cos(ang), np.sin(ang)], 1)
+    c, v = np.array([6.0, 0.0]), np.array([-mover_speed, 0.0])
+    planner = pl.Planner(cfg=cfg, dune=dune)
+    planner.set_path([[30.0, 0.0, 0.0]], pose=[0.0, 0.0, 0.0])
+    pose, min_mover, min_walls, guarded = np.zeros(3), np.inf, np.inf, 0
+    for _ in range(steps):
+        pts = np.concatenate([walls, disc + c])
+        vel = np.concatenate([np.zeros_like(walls), np.tile(v, (len(disc), 1))])
+        out = planner.step(pose, pts, velocities=vel)
+        guarded += int(out.stats.escape)
+        pose = _euler(pose, np.asarray(out.action, np.float64))
+        c = c + 0.1 * v
+        min_mover = min(min_mover, _true_clearance(pose, disc + c))
+        min_walls = min(min_walls, _true_clearance(pose, walls))
+    return min_mover, min_walls, guarded
+
+
+def test_guard_outruns_a_head_on_mover(dune):
+    """NRMP alone backs away at max_reverse_speed (0.3 m/s) and is run over by a 0.6 m/s mover;
+    the guard sees the plan's clearance vanish within its horizon and backs away faster."""
+    hit, _, _ = _corridor_run(dune, CFG, 0.6)
+    assert hit <= 0.0
+    guard = pl.PlannerConfig(guard_horizon=10, guard_speeds=(-1.0, -0.6, 0.0, 0.5, 1.0, 2.0))
+    mover, walls, guarded = _corridor_run(dune, guard, 0.6)
+    assert guarded > 0
+    assert mover > 0.1 and walls > 0.1

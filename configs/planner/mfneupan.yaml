@@ -29,6 +29,19 @@
 # Outcomes flip seed by seed with small changes (chaotic RVO crowds; the planner version alone
 # moves dyna_non_obs by 3 episodes): differences of one or two episodes are within noise.
 # dyna_non_obs seed 5 collides with every setting tried (and with neupan / neupan_gtvel).
+# The guard (planner.py "Stop / escape policy"), measured on 60 seeds (dyna_non_obs seeds 0-59,
+# success/collision/timeout; planner after cb93014, results/s3 and /work/dbg/res in that session):
+#   no guard (15da139 defaults):                                    45/15/0
+#   guard, guard_speeds [0, 0.5, 1, 2] (reverse 0.3), 5 turns:      48/12/0
+#   guard, guard_speeds [-1, -0.6, 0, 0.5, 1, 2], 5 turns:          50/10/0
+#   guard, guard_speeds [-1, -0.6, 0, 0.5, 1, 2], 7 turns (default): 51/9/0
+#     + guard_threshold 0.3:                                         47/13/0
+#     + perception.history_len 20:                                   47/13/0  (5 turns: 53/7/0)
+#   neupan_gtvel (true velocities, single frame) + the guard:       48/12/0
+# dyna_obs seeds 0-29 with the default guard: 27/2/1 (planner=neupan: 26/3/1). Differences of
+# 3-4 episodes in 60 are within noise; the guard's gain over no guard is the consistent part.
+# 7 of the 9 collisions left are movers hitting the stalled robot from behind, where the lidar
+# does not see.
 defaults:
   - neupan
   - /perception@perception: default
@@ -38,6 +51,11 @@ seed: 0                   # prediction key
 # Stall relaxation of d_max only down to 0.6 m (neupan: 0.3): squeezing to 0.3 m among movers
 # measured more collisions among movers (table above)
 stall_d_max: 0.6
+# The guard: a 1 s look-ahead against the moving points; its escapes may back away at up to
+# 1 m/s (NRMP itself stays at max_reverse_speed 0.3)
+guard_horizon: 10
+guard_speeds: [-1.0, -0.6, 0.0, 0.5, 1.0, 2.0]
+guard_turns: 7
 multiframe:               # mfneupan_jax.multiframe.MultiFrameConfig
   mode: union             # union (the paper) | time_indexed
   use_history: true

@@ -41,6 +41,15 @@ detour_max_offset: 3.0
 detour_step: 0.25
 detour_clearance: 0.3
 los_lookahead: 2.0         # m; line-of-sight reference headings while stalled or detouring
+# Guard (planner.py "Stop / escape policy"): the executed plan checked guard_horizon steps ahead
+# against the points moved by their velocities; below guard_threshold it is replaced by the best
+# constant control of {-max_reverse_speed} + guard_speeds x guard_turns turn rates. 0 = off
+# (this single-frame planner; planner=mfneupan turns it on).
+guard_horizon: 0
+guard_threshold: 0.2
+guard_speeds: [0.0, 0.5, 1.0, 2.0]
+guard_turns: 5
+guard_slack: 0.1
 weights:
   q_s: 0.4
   p_u: 0.4
