@@ -26,6 +26,7 @@
 #   defaults (process_noise 1.0, stall_d_max 0.6), later planner versions (README tables):
 #     1eb14e5 (dune_candidate_factor 2):  10/0/0  7/3/0  8/0/2  1/0/0  1/0/0  1/0/0
 #     15da139 (dune_candidate_factor 0):   9/0/1  8/2/0  9/0/1  1/0/0  1/0/0  1/0/0
+#     3696de9 (the guard below on):       10/0/0  8/2/0  8/0/2  1/0/0  1/0/0  1/0/0
 # Outcomes flip seed by seed with small changes (chaotic RVO crowds; the planner version alone
 # moves dyna_non_obs by 3 episodes): differences of one or two episodes are within noise.
 # dyna_non_obs seed 5 collides with every setting tried (and with neupan / neupan_gtvel).
