@@ -279,7 +279,9 @@ class PlannerConfig:
                                    or self.guard_slack < 0 or not self.guard_speeds):
             raise ValueError("guard: guard_turns >= 1, guard_threshold, guard_slack >= 0 and "
                              "at least one guard speed needed")
-        if any(not -self.max_speed[0] <= v <= self.speed_limit for v in self.guard_speeds):
+        if self.guard_horizon and any(
+            not -self.max_speed[0] <= v <= self.speed_limit for v in self.guard_speeds
+        ):
             raise ValueError("guard_speeds must lie in [-max_speed[0], speed limit]")
         self.nrmp_config  # validates the solver options
 

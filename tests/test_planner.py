@@ -364,6 +364,8 @@ def test_guard_controls_grid():
         pl.PlannerConfig(guard_horizon=CFG.receding + 1)
     with pytest.raises(ValueError, match="guard_speeds"):
         pl.PlannerConfig(guard_horizon=5, guard_speeds=(0.0, CFG.speed_limit + 1.0))
+    # the guard's speeds are checked only when it is on
+    pl.PlannerConfig(ref_speed=0.5, guard_speeds=(0.0, 2.0))
 
 
 def test_guard_lookahead_clearance_is_exact(dune):
