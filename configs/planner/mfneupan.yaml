@@ -38,6 +38,8 @@
 #   guard, guard_speeds [-1, -0.6, 0, 0.5, 1, 2], 7 turns (default): 51/9/0
 #     + guard_threshold 0.3:                                         47/13/0
 #     + perception.history_len 20:                                   47/13/0  (5 turns: 53/7/0)
+#     + stall_d_max 0.3:                                             52/8/0
+#     + two-phase candidates (turn in place 2 or 4 steps, then drive): 48/12/0  (not kept)
 #   neupan_gtvel (true velocities, single frame) + the guard:       48/12/0
 # dyna_obs seeds 0-29 with the default guard: 27/2/1 (planner=neupan: 26/3/1). Differences of
 # 3-4 episodes in 60 are within noise; the guard's gain over no guard is the consistent part.
