@@ -818,24 +818,26 @@ def step(
         choice = jnp.where(ok, 0, best)
         return cands[choice], choice > 0, choice == cands.shape[0] - 1
 
-    u_next = sol.u
+    u_next, s_next = sol.u, s_opt
     if cfg.guard_horizon > 0:
         # Guard ("Stop / escape policy"): the executed plan checked over the next guard_horizon
         # steps against the points moved by t dt v; a plan that comes closer than
         # guard_threshold is replaced by the best of a grid of constant controls.
         Kg = cfg.guard_horizon
         u_plan = jnp.concatenate([action[None], sol.u[1:]], axis=0)
-        plan_clear = _lookahead_clearance(
-            cfg, dune, rollout(pose, u_plan, dt)[None], world, step_valid)[0]
+        s_plan = rollout(pose, u_plan, dt)
+        plan_clear = _lookahead_clearance(cfg, dune, s_plan[None], world, step_valid)[0]
         danger = (min_distance < thr) | (plan_clear < cfg.guard_threshold)
 
         def guard(args):
-            action, u_plan = args
+            u_plan, s_plan, plan_clear = args
             cands = _guard_controls(cfg, dtype)  # (C, 2)
             u_c = jnp.broadcast_to(cands[:, None, :], (cands.shape[0], T, 2))
+            s_c = jax.vmap(rollout, in_axes=(None, 0, None))(pose, u_c, dt)
             u_all = jnp.concatenate([u_plan[None], u_c], axis=0)  # (1 + C, T, 2)
-            traj = jax.vmap(rollout, in_axes=(None, 0, None))(pose, u_all, dt)
-            clear = _lookahead_clearance(cfg, dune, traj, world, step_valid)  # (1 + C,)
+            traj = jnp.concatenate([s_plan[None], s_c], axis=0)
+            clear = jnp.concatenate(
+                [plan_clear[None], _lookahead_clearance(cfg, dune, s_c, world, step_valid)])
             # Among plans that keep guard_threshold: the one ending nearest the reference;
             # otherwise the largest clearance.
             gap = jnp.linalg.norm(traj[:, Kg, :2] - ref.s_ref[Kg, :2][None], axis=-1)
@@ -844,11 +846,13 @@ def step(
             choice = jnp.argmax(score)
             chosen = u_all[choice]
             stop = (choice > 0) & jnp.all(chosen[0] == 0.0)
-            return chosen[0], choice > 0, stop, chosen
+            return chosen[0], choice > 0, stop, chosen, traj[choice]
 
-        action, escaped, stop_now, u_next = lax.cond(
+        # (not triggered: the executed action, NRMP's plan and its rollout as the warm start)
+        action, escaped, stop_now, u_next, s_next = lax.cond(
             danger & ~is_arrived, guard,
-            lambda args: (args[0], jnp.array(False), jnp.array(False), sol.u), (action, u_plan)
+            lambda args: (action, jnp.array(False), jnp.array(False), sol.u, s_opt),
+            (u_plan, s_plan, plan_clear),
         )
     else:
         action, escaped, stop_now = lax.cond(
@@ -862,7 +866,7 @@ def step(
         path=state.path,
         progress=ref.progress,
         u_bar=u_next,
-        s_bar=s_opt if cfg.guard_horizon == 0 else rollout(pose, u_next, dt),
+        s_bar=s_next,
         warm=sol.warm,
         last_action=action,
         step_count=state.step_count + 1,
