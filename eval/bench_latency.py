@@ -262,9 +262,11 @@ def main(cfg: DictConfig) -> dict:
     raw = OmegaConf.to_container(cfg, resolve=True)
     planner = planner_lib.Planner.from_dict(raw["planner"], raw["robot"], checkpoint=raw["checkpoint"])
     res = bench_planner(planner, raw["num_points"], raw["repeats"], raw["warmup"])
-    res["throughput"] = bench_throughput(planner, raw["num_points"], raw["batches"], raw["batch_repeats"])
+    # Per-frame latencies before the batched throughput: timed after the batch-512 runs, the
+    # same single-frame perception program measured 1.34 ms median instead of 0.70-0.84 ms.
     if raw["time_perception"]:
         res.update(bench_perception(raw))
+    res["throughput"] = bench_throughput(planner, raw["num_points"], raw["batches"], raw["batch_repeats"])
     res["dune_train"] = bench_dune_train(raw) if raw["train_dune"] else None
     res["settings"] = {
         "num_points": raw["num_points"], "repeats": raw["repeats"], "warmup": raw["warmup"],
