@@ -60,7 +60,7 @@ def load_baseline(path: pathlib.Path) -> dict:
 
 
 def markdown(rows: list[dict]) -> str:
-    head = ("| world | planner | success | collision | timeout | path m (median, successes) "
+    head = ("| world | planner | success (95% CI) | collision | timeout | path m (median, successes) "
             "| step ms median / p95 | reference NeuPAN: success / collision, path m, step ms |")
     lines = [head, "|" + "---|" * 8]
     for r in rows:
@@ -70,8 +70,10 @@ def markdown(rows: list[dict]) -> str:
                    f"{ref['path_length_m_median_of_successes'] or '-'}, {ref['planner_step_ms_median']}"
                    if ref else "-")
         path = s.get("path_length_m_median_of_successes")
+        ci = s.get("success_rate_ci95")
+        ci_txt = f" ({ci[0]:.2f}-{ci[1]:.2f})" if ci else ""
         lines.append(
-            f"| {r['world']} | {r['planner']} | {s['success']}/{s['episodes']} | {s['collision']} "
+            f"| {r['world']} | {r['planner']} | {s['success']}/{s['episodes']}{ci_txt} | {s['collision']} "
             f"| {s['timeout']} | {'-' if path is None else f'{path:.2f}'} "
             f"| {_fmt(s.get('step_ms_median'))} / {_fmt(s.get('step_ms_p95'))} | {ref_txt} |"
         )
@@ -122,12 +124,14 @@ def main(cfg: DictConfig) -> list:
     out.write_text(json.dumps({"suite": suite, "max_steps": settings.max_steps, "cells": rows}, indent=1))
     with open(out.with_suffix(".csv"), "w", newline="") as f:
         wr = csv.writer(f)
-        wr.writerow(["world", "planner", "success", "episodes", "collision", "timeout",
-                     "path_m_median_of_successes", "step_ms_median", "step_ms_p95"])
+        wr.writerow(["world", "planner", "success", "episodes", "success_ci95_low",
+                     "success_ci95_high", "collision", "timeout", "path_m_median_of_successes",
+                     "step_ms_median", "step_ms_p95"])
         for r in rows:
             s = r["summary"]
-            wr.writerow([r["world"], r["planner"], s["success"], s["episodes"], s["collision"],
-                         s["timeout"], s.get("path_length_m_median_of_successes"),
+            ci = s.get("success_rate_ci95") or [None, None]
+            wr.writerow([r["world"], r["planner"], s["success"], s["episodes"], ci[0], ci[1],
+                         s["collision"], s["timeout"], s.get("path_length_m_median_of_successes"),
                          s.get("step_ms_median"), s.get("step_ms_p95")])
     table = markdown(rows)
     out.with_suffix(".md").write_text(table + "\n")

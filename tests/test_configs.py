@@ -44,7 +44,7 @@ def test_misspelled_planner_key_fails_loudly(planner):
 
 
 @pytest.mark.parametrize(
-    "name", ["run_irsim", "train_dune", "bench_latency", "run_suite", "fit_gmm"]
+    "name", ["run_irsim", "train_dune", "bench_latency", "run_suite", "fit_gmm", "compare_runs"]
 )
 def test_top_level_configs_compose(name):
     if not (CONFIGS / f"{name}.yaml").is_file():
@@ -77,4 +77,8 @@ def test_suite_markdown_table_and_baseline(tmp_path):
     table = suite.markdown([{"world": "dyna_obs", "planner": "mfneupan", "summary": summary, "reference": ref}])
     row = table.splitlines()[-1]
     assert row == "| dyna_obs | mfneupan | 9/10 | 0 | 1 | 101.23 | 2.50 / 4.00 | 4/10 / 2, 109.81, 25.1 |"
+    # with the summary's Wilson interval (as summarize() writes it) the success cell shows it
+    summary["success_rate_ci95"] = [0.5958, 0.9821]
+    table = suite.markdown([{"world": "dyna_obs", "planner": "mfneupan", "summary": summary, "reference": ref}])
+    assert "| 9/10 (0.60-0.98) | 0 |" in table.splitlines()[-1]
     assert suite.load_baseline(tmp_path / "missing.json") == {}

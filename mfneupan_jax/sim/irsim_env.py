@@ -55,6 +55,8 @@ from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
 import numpy as np
 import yaml
 
+from mfneupan_jax.sim.stats import wilson_interval
+
 __all__ = [
     "Observation",
     "ControlResult",
@@ -710,8 +712,14 @@ def _polyline_length(w: np.ndarray) -> float:
     return float(np.sum(np.linalg.norm(np.diff(w[:, :2], axis=0), axis=1)))
 
 
+def _ci(k: int, n: int):
+    ci = wilson_interval(k, n, 0.95)
+    return None if ci is None else [round(ci[0], 4), round(ci[1], 4)]
+
+
 def summarize(episodes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """Aggregates episode dicts: success/collision/timeout counts, path lengths, step times."""
+    """Aggregates episode dicts: success/collision/timeout counts (with Wilson 95 % intervals of
+    the success and collision rates), path lengths, step times."""
     n = len(episodes)
     succ = [e for e in episodes if e["success"]]
     pooled = [ms for e in episodes for ms in e.get("_step_ms", [])]
@@ -719,11 +727,15 @@ def summarize(episodes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     clear = [e["min_clearance_m"] for e in episodes if e["min_clearance_m"] is not None]
     rmse = [e["velocity_rmse_mps"] for e in episodes if e.get("velocity_rmse_mps") is not None]
     ids = [e["id_switches"] for e in episodes if e.get("id_switches") is not None]
+    n_coll = sum(bool(e["collision"]) for e in episodes)
     return {
         "episodes": n,
         "success": len(succ),
         "success_rate": (len(succ) / n) if n else None,
-        "collision": sum(bool(e["collision"]) for e in episodes),
+        # Wilson 95 % intervals (mfneupan_jax.sim.stats): ten seeds say little
+        "success_rate_ci95": _ci(len(succ), n),
+        "collision": n_coll,
+        "collision_rate_ci95": _ci(n_coll, n),
         "timeout": sum(bool(e["timeout"]) for e in episodes),
         "path_length_m_median_of_successes": (
             float(np.median([e["path_length_m"] for e in succ])) if succ else None
@@ -802,8 +814,10 @@ def format_table(report: Mapping[str, Any]) -> str:
     def f(v, fmt="{:.2f}"):
         return "-" if v is None else fmt.format(v)
 
+    ci = s.get("success_rate_ci95")
+    ci_txt = f" (95% CI {ci[0]:.2f}-{ci[1]:.2f})" if ci else ""
     lines.append(
-        f"success {s['success']}/{s['episodes']}  collision {s['collision']}  timeout {s['timeout']}"
+        f"success {s['success']}/{s['episodes']}{ci_txt}  collision {s['collision']}  timeout {s['timeout']}"
         f"  path_m(median, successes) {f(s['path_length_m_median_of_successes'])}"
         f"  step_ms median {f(s['step_ms_median'])} p95 {f(s['step_ms_p95'])}"
         f"  min clearance {f(s['min_clearance_m_min'], '{:.3f}')} m"

@@ -1,0 +1,9 @@
+# Paired comparison of two runs: `python eval/compare_runs.py a=<baseline.json> b=<variant.json>`
+a: ???              # run_irsim.py or run_suite.py JSON (relative to where you launch)
+b: ???
+planner_a: null     # the planner's cells, where a suite file holds several planners
+planner_b: null
+confidence: 0.95    # Wilson and bootstrap interval level
+bootstrap: 2000     # resamples for the path-ratio interval (0: none)
+seed: 0             # bootstrap generator seed
+out: null           # JSON path; default <hydra run dir>/compare.json

@@ -1,0 +1,117 @@
+"""Paired comparison of two closed-loop runs on the seeds they share.
+
+    python eval/compare_runs.py a=results/base.json b=results/variant.json
+    python eval/compare_runs.py a=results/suite_np.json b=results/suite_mf.json \
+        planner_a=neupan planner_b=mfneupan out=results/compare.json
+
+``a`` and ``b`` are ``eval/run_irsim.py`` JSONs (one world) or ``eval/run_suite.py`` JSONs (cells
+matched by world; ``planner_a`` / ``planner_b`` pick the planner where a suite file holds
+several). For each world it prints success / collision / timeout with Wilson intervals, the
+seeds on which the two runs disagree with the exact McNemar p-value, and the ratio of total path
+lengths on the seeds both complete with a bootstrap interval (``mfneupan_jax.sim.stats``). Writes
+the comparison as JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from hydra.utils import get_original_cwd
+from omegaconf import DictConfig, OmegaConf
+
+from mfneupan_jax.sim.stats import compare_episodes
+
+
+def _abs(path: str) -> pathlib.Path:
+    p = pathlib.Path(path).expanduser()
+    return p if p.is_absolute() else pathlib.Path(get_original_cwd()) / p
+
+
+def load_runs(path: pathlib.Path, planner: str | None) -> dict[str, list]:
+    """``{world: episodes}`` from a run_irsim.py or run_suite.py JSON.
+
+    Raises:
+      FileNotFoundError: no such file.
+      ValueError: neither format, a planner missing from a suite file, or a world held twice.
+    """
+    if not path.is_file():
+        raise FileNotFoundError(f"no such results file: {path}")
+    data = json.loads(path.read_text())
+    if "cells" in data:
+        cells = [c for c in data["cells"] if planner is None or c["planner"] == planner]
+        if not cells:
+            have = sorted({c["planner"] for c in data["cells"]})
+            raise ValueError(f"{path}: no cell for planner {planner!r}; planners here: {have}")
+        out: dict[str, list] = {}
+        for c in cells:
+            if c["world"] in out:
+                raise ValueError(f"{path}: world {c['world']!r} appears for several planners; "
+                                 "choose one with planner_a / planner_b")
+            out[c["world"]] = c["episodes"]
+        return out
+    if "episodes" in data:
+        # the world's tag as run_irsim.py names it (an IR-SIM example's env.yaml: its folder)
+        world = pathlib.Path(str((data.get("settings") or {}).get("world", path.stem)))
+        return {world.parent.name if world.stem == "env" else world.stem: data["episodes"]}
+    raise ValueError(f"{path}: not a run_irsim.py or run_suite.py results file (no 'episodes' or 'cells')")
+
+
+def _rate(c: dict, key: str) -> str:
+    ci = c[f"{key}_rate_ci"]
+    return f"{c[key]}/{c['episodes']} ({ci[0]:.2f}-{ci[1]:.2f})"
+
+
+def format_comparison(world: str, name_a: str, name_b: str, r: dict) -> str:
+    """A readable block for one world."""
+    a, b, p = r["a"], r["b"], r["path"]
+    pct = int(round(100 * r["confidence"]))
+    w = max(len(name_a), len(name_b), 3)
+    lines = [f"{world}: {len(r['seeds'])} shared seeds",
+             f"  {'run':{w}s}  {'success (' + str(pct) + '% CI)':22s}  {'collision (' + str(pct) + '% CI)':22s}  timeout"]
+    for name, c in ((name_a, a), (name_b, b)):
+        lines.append(f"  {name:{w}s}  {_rate(c, 'success'):22s}  {_rate(c, 'collision'):22s}  {c['timeout']}")
+    lines.append(f"  success differs on {len(r['only_a_success']) + len(r['only_b_success'])} seeds "
+                 f"(only a: {r['only_a_success']}, only b: {r['only_b_success']}); "
+                 f"exact McNemar p = {r['success_p_value']:.3f}")
+    lines.append(f"  collision differs on {len(r['only_a_collision']) + len(r['only_b_collision'])} "
+                 f"seeds (only a: {r['only_a_collision']}, only b: {r['only_b_collision']}); "
+                 f"p = {r['collision_p_value']:.3f}")
+    if p["ratio"] is None:
+        lines.append("  path: no seed that both complete")
+    else:
+        ci = p["ratio_ci"]
+        ci_txt = f" ({pct}% bootstrap CI {ci[0]:+.1%} .. {ci[1]:+.1%})" if ci else ""
+        lines.append(f"  path on the {len(p['seeds'])} seeds both complete: a {p['total_a_m']:.1f} m, "
+                     f"b {p['total_b_m']:.1f} m, b/a {p['ratio']:+.1%}{ci_txt}, median per seed "
+                     f"{p['median_seed_ratio']:+.1%}")
+    return "\n".join(lines)
+
+
+@hydra.main(version_base=None, config_path="../configs", config_name="compare_runs")
+def main(cfg: DictConfig) -> dict:
+    raw = OmegaConf.to_container(cfg, resolve=True)
+    pa, pb = _abs(str(raw["a"])), _abs(str(raw["b"]))
+    runs_a, runs_b = load_runs(pa, raw["planner_a"]), load_runs(pb, raw["planner_b"])
+    worlds = [w for w in runs_a if w in runs_b]
+    if not worlds:
+        raise ValueError(f"no world in common: {sorted(runs_a)} vs {sorted(runs_b)}")
+    res = {}
+    blocks = []
+    for w in worlds:
+        r = compare_episodes(runs_a[w], runs_b[w], confidence=float(raw["confidence"]),
+                             n_boot=int(raw["bootstrap"]), seed=int(raw["seed"]))
+        res[w] = r
+        blocks.append(format_comparison(w, f"a={pa.name}", f"b={pb.name}", r))
+    out = _abs(raw["out"]) if raw["out"] else pathlib.Path(HydraConfig.get().runtime.output_dir) / "compare.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"a": str(pa), "b": str(pb), "worlds": res}, indent=1))
+    print("\n\n".join(blocks))
+    print(f"wrote {out}")
+    return res
+
+
+if __name__ == "__main__":
+    main()

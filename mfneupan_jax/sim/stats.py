@@ -1,0 +1,164 @@
+"""Statistics for closed-loop results: how much ten (or sixty) seeds can say.
+
+Outcomes in the dynamic worlds flip seed by seed with small changes to the planner, so a
+difference of one or two episodes in ten is usually noise. These helpers put numbers on that:
+
+* :func:`wilson_interval`: confidence interval of a success (or collision) rate, the Wilson score
+  interval, which stays inside ``[0, 1]`` and behaves at ``0/n`` and ``n/n``.
+* :func:`mcnemar_exact`: two runs on the *same* seeds differ only on their discordant seeds
+  (success in one, failure in the other). Under "no difference" each discordant seed is a fair
+  coin, so the two-sided exact p-value is the binomial tail ``P(X <= min(b, c))`` doubled
+  (capped at 1), ``X ~ Bin(b + c, 1/2)``.
+* :func:`compare_episodes`: per-seed comparison of two episode lists (``run_irsim.py`` /
+  ``run_suite.py`` JSON), including the ratio of total path lengths on the seeds both complete,
+  with a seeded bootstrap interval over those seeds.
+
+Pure numpy and the standard library; no simulator needed.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from statistics import NormalDist
+from typing import Any
+
+import numpy as np
+
+__all__ = ["wilson_interval", "mcnemar_exact", "compare_episodes"]
+
+
+def wilson_interval(k: int, n: int, confidence: float = 0.95) -> tuple[float, float] | None:
+    """Wilson score interval of a binomial proportion ``k / n``; ``None`` when ``n == 0``.
+
+    With ``z`` the two-sided normal quantile, ``p = k / n``::
+
+        centre = (p + z^2 / (2 n)) / (1 + z^2 / n)
+        half   = z / (1 + z^2 / n) * sqrt(p (1 - p) / n + z^2 / (4 n^2))
+
+    Raises:
+      ValueError: ``k`` outside ``[0, n]`` or ``confidence`` outside ``(0, 1)``.
+    """
+    k, n = int(k), int(n)
+    if n < 0 or not 0 <= k <= n:
+        raise ValueError(f"wilson_interval: need 0 <= k <= n, got k={k}, n={n}")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"wilson_interval: confidence must lie in (0, 1), got {confidence}")
+    if n == 0:
+        return None
+    z = NormalDist().inv_cdf(0.5 + confidence / 2.0)
+    p = k / n
+    den = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z / den * math.sqrt(p * (1.0 - p) / n + z * z / (4 * n * n))
+    # (exact ends at 0/n and n/n, where rounding would leave 1 - 1e-16)
+    lo = 0.0 if k == 0 else max(0.0, centre - half)
+    hi = 1.0 if k == n else min(1.0, centre + half)
+    return lo, hi
+
+
+def mcnemar_exact(b: int, c: int) -> float:
+    """Two-sided exact McNemar p-value from the discordant counts ``b`` and ``c``.
+
+    ``b``: seeds where only the first run succeeded; ``c``: only the second. 1.0 when there is no
+    discordant seed.
+    """
+    b, c = int(b), int(c)
+    if b < 0 or c < 0:
+        raise ValueError(f"mcnemar_exact: counts must be >= 0, got {b}, {c}")
+    n = b + c
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, i) for i in range(min(b, c) + 1)) / 2.0**n
+    return min(1.0, 2.0 * tail)
+
+
+def _outcome(e: Mapping[str, Any]) -> str:
+    return "success" if e["success"] else "collision" if e["collision"] else "timeout"
+
+
+def compare_episodes(
+    a: Sequence[Mapping[str, Any]],
+    b: Sequence[Mapping[str, Any]],
+    confidence: float = 0.95,
+    n_boot: int = 2000,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Paired comparison of two episode lists on the seeds they share.
+
+    Args:
+      a, b: episode dicts with ``seed``, ``success``, ``collision``, ``path_length_m``.
+      confidence: level of the Wilson and bootstrap intervals.
+      n_boot: bootstrap resamples of the both-complete seeds (0: no interval).
+      seed: bootstrap generator seed (the result is deterministic).
+
+    Returns:
+      A dict: ``seeds`` (shared, sorted), per run ``a`` / ``b`` the success / collision /
+      timeout counts with Wilson intervals of the success and collision rates; the discordant
+      seeds (``only_a_success``, ``only_b_success``, the same for collisions) and the McNemar
+      p-values; ``path`` on the seeds both complete: ``seeds``, totals, ``ratio`` (``b / a - 1``
+      of the totals), the bootstrap interval of that ratio and the median per-seed ratio; and
+      ``per_seed`` rows ``(seed, outcome_a, outcome_b, path_a, path_b)``.
+
+    Raises:
+      ValueError: a seed repeated within one list, or no shared seed.
+    """
+    def by_seed(eps, name):
+        out = {}
+        for e in eps:
+            s = int(e["seed"])
+            if s in out:
+                raise ValueError(f"compare_episodes: seed {s} appears twice in run {name}")
+            out[s] = e
+        return out
+
+    A, B = by_seed(a, "a"), by_seed(b, "b")
+    seeds = sorted(set(A) & set(B))
+    if not seeds:
+        raise ValueError("compare_episodes: the two runs share no seed")
+
+    def counts(E):
+        n = len(seeds)
+        k_s = sum(bool(E[s]["success"]) for s in seeds)
+        k_c = sum(bool(E[s]["collision"]) for s in seeds)
+        return {"episodes": n, "success": k_s, "collision": k_c,
+                "timeout": sum(_outcome(E[s]) == "timeout" for s in seeds),
+                "success_rate_ci": wilson_interval(k_s, n, confidence),
+                "collision_rate_ci": wilson_interval(k_c, n, confidence)}
+
+    def discordant(key):
+        only_a = [s for s in seeds if A[s][key] and not B[s][key]]
+        only_b = [s for s in seeds if B[s][key] and not A[s][key]]
+        return only_a, only_b
+
+    sa, sb = discordant("success")
+    ca, cb = discordant("collision")
+    both = [s for s in seeds if A[s]["success"] and B[s]["success"]]
+    pa = np.asarray([float(A[s]["path_length_m"]) for s in both])
+    pb = np.asarray([float(B[s]["path_length_m"]) for s in both])
+    path: dict[str, Any] = {"seeds": both, "total_a_m": float(pa.sum()), "total_b_m": float(pb.sum()),
+                            "ratio": None, "ratio_ci": None, "median_seed_ratio": None}
+    if both:
+        path["ratio"] = float(pb.sum() / pa.sum() - 1.0)
+        path["median_seed_ratio"] = float(np.median(pb / pa) - 1.0)
+        if n_boot > 0 and len(both) > 1:
+            rng = np.random.default_rng(seed)
+            idx = rng.integers(0, len(both), (int(n_boot), len(both)))
+            boot = pb[idx].sum(axis=1) / pa[idx].sum(axis=1) - 1.0
+            lo, hi = np.quantile(boot, [(1 - confidence) / 2, (1 + confidence) / 2])
+            path["ratio_ci"] = (float(lo), float(hi))
+    return {
+        "seeds": seeds,
+        "confidence": confidence,
+        "a": counts(A),
+        "b": counts(B),
+        "only_a_success": sa,
+        "only_b_success": sb,
+        "success_p_value": mcnemar_exact(len(sa), len(sb)),
+        "only_a_collision": ca,
+        "only_b_collision": cb,
+        "collision_p_value": mcnemar_exact(len(ca), len(cb)),
+        "path": path,
+        "per_seed": [(s, _outcome(A[s]), _outcome(B[s]), float(A[s]["path_length_m"]),
+                      float(B[s]["path_length_m"])) for s in seeds],
+    }

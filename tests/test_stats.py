@@ -1,0 +1,131 @@
+"""Closed-loop statistics (mfneupan_jax.sim.stats) against scipy, and the compare_runs entry point."""
+
+import importlib.util
+import json
+import pathlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from scipy import stats as sps
+
+from mfneupan_jax.sim import irsim_env as sim
+from mfneupan_jax.sim.stats import compare_episodes, mcnemar_exact, wilson_interval
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("k,n", [(0, 10), (1, 10), (8, 10), (10, 10), (51, 60), (3, 7), (0, 1)])
+@pytest.mark.parametrize("confidence", [0.9, 0.95])
+def test_wilson_interval_matches_scipy(k, n, confidence):
+    lo, hi = wilson_interval(k, n, confidence)
+    ref = sps.binomtest(k, n).proportion_ci(confidence_level=confidence, method="wilson")
+    np.testing.assert_allclose([lo, hi], [ref.low, ref.high], atol=1e-12)
+    assert 0.0 <= lo <= k / n <= hi <= 1.0
+
+
+def test_wilson_interval_bad_input():
+    assert wilson_interval(0, 0) is None
+    with pytest.raises(ValueError, match="0 <= k <= n"):
+        wilson_interval(11, 10)
+    with pytest.raises(ValueError, match="confidence"):
+        wilson_interval(1, 10, 1.5)
+
+
+@pytest.mark.parametrize("b,c", [(0, 0), (0, 5), (3, 9), (7, 7), (12, 4), (1, 0), (20, 30)])
+def test_mcnemar_exact_matches_a_binomial_test(b, c):
+    ref = 1.0 if b + c == 0 else sps.binomtest(b, b + c, 0.5).pvalue
+    assert mcnemar_exact(b, c) == pytest.approx(ref, abs=1e-12)
+    assert mcnemar_exact(b, c) == mcnemar_exact(c, b)
+
+
+def _ep(seed, outcome, path):
+    return {"seed": seed, "success": outcome == "S", "collision": outcome == "C",
+            "timeout": outcome == "T", "path_length_m": path}
+
+
+def test_compare_episodes_counts_discordant_seeds_and_path_ratio():
+    a = [_ep(0, "S", 10.0), _ep(1, "S", 20.0), _ep(2, "C", 3.0), _ep(3, "T", 8.0), _ep(4, "S", 5.0),
+         _ep(9, "S", 1.0)]  # seed 9 is not in b: ignored
+    b = [_ep(4, "S", 6.0), _ep(3, "S", 12.0), _ep(2, "S", 9.0), _ep(1, "C", 4.0), _ep(0, "S", 11.0)]
+    r = compare_episodes(a, b, n_boot=500, seed=3)
+    assert r["seeds"] == [0, 1, 2, 3, 4]
+    assert (r["a"]["success"], r["a"]["collision"], r["a"]["timeout"]) == (3, 1, 1)
+    assert (r["b"]["success"], r["b"]["collision"], r["b"]["timeout"]) == (4, 1, 0)
+    assert r["only_a_success"] == [1] and r["only_b_success"] == [2, 3]
+    assert r["only_a_collision"] == [2] and r["only_b_collision"] == [1]
+    assert r["success_p_value"] == pytest.approx(sps.binomtest(1, 3, 0.5).pvalue)
+    assert r["a"]["success_rate_ci"] == wilson_interval(3, 5)
+    # both complete on seeds 0 and 4: totals 15 vs 17
+    p = r["path"]
+    assert p["seeds"] == [0, 4] and p["total_a_m"] == 15.0 and p["total_b_m"] == 17.0
+    assert p["ratio"] == pytest.approx(17 / 15 - 1)
+    assert p["median_seed_ratio"] == pytest.approx(np.median([11 / 10, 6 / 5]) - 1)
+    lo, hi = p["ratio_ci"]
+    # the bootstrap resamples seeds 0 and 4 only: its ratios lie between theirs
+    assert 0.1 - 1e-12 <= lo <= p["ratio"] <= hi <= 0.2 + 1e-12
+    assert compare_episodes(a, b, n_boot=500, seed=3) == r  # deterministic
+    assert r["per_seed"][1] == (1, "success", "collision", 20.0, 4.0)
+
+
+def test_compare_episodes_bad_input():
+    with pytest.raises(ValueError, match="share no seed"):
+        compare_episodes([_ep(0, "S", 1.0)], [_ep(1, "S", 1.0)])
+    with pytest.raises(ValueError, match="appears twice"):
+        compare_episodes([_ep(0, "S", 1.0), _ep(0, "C", 1.0)], [_ep(0, "S", 1.0)])
+    r = compare_episodes([_ep(0, "C", 1.0)], [_ep(0, "S", 1.0)])
+    assert r["path"]["ratio"] is None and r["path"]["ratio_ci"] is None
+
+
+def test_summarize_reports_wilson_intervals():
+    eps = [dict(_ep(s, o, 10.0), steps=100, min_clearance_m=0.5) for s, o in enumerate("SSSSSSSSCT")]
+    s = sim.summarize(eps)
+    assert s["success"] == 8 and s["collision"] == 1
+    np.testing.assert_allclose(s["success_rate_ci95"], wilson_interval(8, 10), atol=1e-4)
+    np.testing.assert_allclose(s["collision_rate_ci95"], wilson_interval(1, 10), atol=1e-4)
+    assert "success 8/10 (95% CI 0.49-0.94)" in sim.format_table({"episodes": eps, "summary": s})
+
+
+def _run_json(path, episodes, world="/x/irsim_worlds/dyna_obs/env.yaml"):
+    path.write_text(json.dumps({"episodes": episodes, "summary": {}, "settings": {"world": world}}))
+    return path
+
+
+def test_compare_runs_entry_point(tmp_path):
+    a = _run_json(tmp_path / "a.json", [_ep(s, o, 10.0 + s) for s, o in enumerate("SSCSS")])
+    b = _run_json(tmp_path / "b.json", [_ep(s, o, 11.0 + s) for s, o in enumerate("SSSSC")])
+    out = tmp_path / "cmp.json"
+    res = subprocess.run(
+        [sys.executable, str(ROOT / "eval" / "compare_runs.py"), f"a={a}", f"b={b}", f"out={out}",
+         "bootstrap=200", f"hydra.run.dir={tmp_path / 'hydra'}"],
+        capture_output=True, text=True, cwd=tmp_path, timeout=300,
+    )
+    assert res.returncode == 0, res.stderr
+    assert "dyna_obs: 5 shared seeds" in res.stdout
+    assert "only a: [4], only b: [2]" in res.stdout
+    r = json.loads(out.read_text())["worlds"]["dyna_obs"]
+    assert r["path"]["seeds"] == [0, 1, 3] and r["success_p_value"] == 1.0
+
+
+def test_compare_runs_loads_suite_cells_and_rejects_other_files(tmp_path):
+    spec = importlib.util.spec_from_file_location("compare_runs", ROOT / "eval" / "compare_runs.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    suite = tmp_path / "suite.json"
+    cells = [{"world": w, "planner": p, "episodes": [_ep(0, "S", 1.0)]}
+             for w in ("corridor", "dyna_obs") for p in ("neupan", "mfneupan")]
+    suite.write_text(json.dumps({"cells": cells}))
+    assert sorted(mod.load_runs(suite, "neupan")) == ["corridor", "dyna_obs"]
+    with pytest.raises(ValueError, match="planner_a / planner_b"):
+        mod.load_runs(suite, None)
+    with pytest.raises(ValueError, match="planners here"):
+        mod.load_runs(suite, "nope")
+    other = tmp_path / "other.json"
+    other.write_text("{}")
+    with pytest.raises(ValueError, match="not a run_irsim.py or run_suite.py"):
+        mod.load_runs(other, None)
+    with pytest.raises(FileNotFoundError):
+        mod.load_runs(tmp_path / "missing.json", None)
+    run = _run_json(tmp_path / "r.json", [_ep(0, "S", 1.0)], world="/w/configs/worlds/corridor.yaml")
+    assert list(mod.load_runs(run, None)) == ["corridor"]
