@@ -7,3 +7,4 @@ confidence: 0.95    # Wilson and bootstrap interval level
 bootstrap: 2000     # resamples for the path-ratio interval (0: none)
 seed: 0             # bootstrap generator seed
 out: null           # JSON path; default <hydra run dir>/compare.json
+plot: true          # one PNG per world beside it: <out>_<world>.png

@@ -23,7 +23,8 @@ max_steps: 1000
 arrive_threshold: 0.1  # success radius around the route end (m), the reference's
 out: null              # JSON path; default <hydra run dir>/irsim_<world>_<planner>.json (+ .csv)
 save_gif: false        # off-screen rendering, one GIF per episode next to the JSON
-record_trajectory: false
+record_trajectory: false  # poses, route and start obstacles per episode in the JSON
+plot: true             # PNG next to the JSON: robot paths and path length per seed, by outcome
 controller: null       # registry name; null = the planner group choice (neupan, neupan_gtvel, ...)
 progress_bar: true
 log_level: ERROR       # IR-SIM's own logger

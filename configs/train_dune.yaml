@@ -8,6 +8,7 @@ defaults:
 # Set out_dir to mfneupan_jax/checkpoints/diff_default to refresh the shipped checkpoint.
 out_dir: ${hydra:runtime.output_dir}/dune
 progress_bar: true
+plot: true         # training curves (loss terms, learning rate) as dune_training.png + .json in the run dir
 
 wandb:
   mode: disabled   # disabled | offline | online

@@ -9,7 +9,7 @@ matched by world; ``planner_a`` / ``planner_b`` pick the planner where a suite f
 several). For each world it prints success / collision / timeout with Wilson intervals, the
 seeds on which the two runs disagree with the exact McNemar p-value, and the ratio of total path
 lengths on the seeds both complete with a bootstrap interval (``mfneupan_jax.sim.stats``). Writes
-the comparison as JSON.
+the comparison as JSON and, per world, a PNG (outcomes per seed, path of b against a).
 """
 
 from __future__ import annotations
@@ -108,8 +108,16 @@ def main(cfg: DictConfig) -> dict:
     out = _abs(raw["out"]) if raw["out"] else pathlib.Path(HydraConfig.get().runtime.output_dir) / "compare.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"a": str(pa), "b": str(pb), "worlds": res}, indent=1))
+    written = [out]
+    if raw["plot"]:
+        from mfneupan_jax.plots import comparison_figure  # noqa: PLC0415
+
+        for w, r in res.items():
+            png = out.with_name(f"{out.stem}_{w}.png")
+            comparison_figure(r, f"a={pa.stem}", f"b={pb.stem}", title=w).savefig(png, dpi=110)
+            written.append(png)
     print("\n\n".join(blocks))
-    print(f"wrote {out}")
+    print("wrote " + ", ".join(map(str, written)))
     return res
 
 

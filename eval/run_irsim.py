@@ -5,7 +5,8 @@
         route=../shared/anchors/irsim_worlds/dyna_obs/reference_planner.yaml planner=neupan_gtvel
     python eval/run_irsim.py world=small episodes=1 save_gif=true
 
-Writes a JSON {"episodes", "summary", "settings"} and a CSV beside it, and prints a table.
+Writes a JSON {"episodes", "summary", "settings"}, a CSV and a PNG (robot paths and path length
+per seed, coloured by outcome; ``plot=false`` skips it) beside it, and prints a table.
 Relative paths are resolved against the directory you launched from.
 """
 
@@ -63,7 +64,7 @@ def main(cfg: DictConfig) -> dict:
         arrive_threshold=float(raw["arrive_threshold"]),
         save_gif=bool(raw["save_gif"]),
         gif_dir=str(out.parent) if raw["save_gif"] else None,
-        record_trajectory=bool(raw["record_trajectory"]),
+        record_trajectory=bool(raw["record_trajectory"]) or bool(raw["plot"]),
         log_level=str(raw["log_level"]),
         repair_phantom_returns=bool(raw["repair_phantom_returns"]),
     )
@@ -110,6 +111,14 @@ def main(cfg: DictConfig) -> dict:
         "xla_flags": os.environ.get("XLA_FLAGS"),
         "step_ms": "wall time of controller.act() per step (includes jit compile on the first call)",
     }
+    if raw["plot"]:
+        from mfneupan_jax.plots import episodes_figure  # noqa: PLC0415
+
+        episodes_figure(report, title=f"{world_tag} / {name}").savefig(out.with_suffix(".png"), dpi=110)
+    if not raw["record_trajectory"]:  # recorded for the plot only
+        for ep in report["episodes"]:
+            for k in ("trajectory", "route", "obstacles"):
+                ep.pop(k, None)
     out.write_text(json.dumps(report, indent=1))
     header, rows = sim.table_rows(report)
     with open(out.with_suffix(".csv"), "w", newline="") as f:
@@ -117,7 +126,8 @@ def main(cfg: DictConfig) -> dict:
         w.writerow(header)
         w.writerows(rows)
     print(sim.format_table(report))
-    print(f"wrote {out} and {out.with_suffix('.csv')}")
+    extra = f", {out.with_suffix('.png')}" if raw["plot"] else ""
+    print(f"wrote {out}, {out.with_suffix('.csv')}{extra}")
     return report["summary"]
 
 

@@ -208,6 +208,10 @@ def test_train_script_tiny_multirun(tmp_path):
         assert "robot=" + name in meta["command"]
         robot = make_robot(vertices=meta["robot"]["vertices"])
         assert params.G.shape == (robot.num_edges, 2)
+        # training curves: one record per log_every steps, and their figure
+        hist = json.loads((sweep / str(i) / "dune_training.json").read_text())
+        assert [h["step"] for h in hist] == [10, 20] and all(np.isfinite(h["loss"]) for h in hist)
+        assert (sweep / str(i) / "dune_training.png").stat().st_size > 1000
     # The shipped checkpoint was not touched.
     assert json.loads((DEFAULT_CHECKPOINT / "meta.json").read_text())["train"]["steps"] > 20
 

@@ -286,6 +286,34 @@ def test_collision_fails_and_ends_episode(tmp_path):
                         ie.EpisodeSettings(max_steps=200))
     assert ep["collision"] and not ep["success"] and not ep["timeout"]
     assert ep["steps"] < 60 and ep["min_clearance_m"] == 0.0
+    assert "trajectory" not in ep
+
+
+def test_recorded_trajectory_route_and_obstacles_and_their_figure(tmp_path):
+    from mfneupan_jax.plots import episodes_figure
+
+    world = tmp_path / "wall.yaml"
+    world.write_text(WALL_WORLD)
+    route = ie.Route(np.array([[12.0, 2.0, 0.0]]), "line")
+    ep = ie.run_episode(world, PurePursuit(speed=3.0, lookahead=0.5), 0, route,
+                        ie.EpisodeSettings(max_steps=200, record_trajectory=True))
+    tr = np.asarray(ep["trajectory"])
+    assert tr.shape == (ep["steps"] + 1, 3)
+    np.testing.assert_allclose(tr[0], [1.0, 2.0, 0.4], atol=1e-9)
+    assert np.asarray(ep["route"])[-1].tolist() == [12.0, 2.0]
+    # the wall: one closed outline, its x extent that of the 1 m thick rectangle at x = 6.5
+    (wall,) = ep["obstacles"]
+    xy = np.asarray(wall["outline"])
+    np.testing.assert_allclose([xy[:, 0].min(), xy[:, 0].max()], [6.0, 7.0], atol=1e-6)
+    np.testing.assert_allclose(xy[0], xy[-1])
+    report = {"episodes": [ep], "summary": ie.summarize([dict(ep, _step_ms=[1.0])])}
+    fig = episodes_figure(report, title="wall")
+    ax = fig.axes[0]
+    # obstacle outline, route, path, start marker, collision marker
+    assert len(ax.lines) + len(ax.patches) >= 5
+    assert any(ln.get_marker() == "x" for ln in ax.lines)
+    fig.savefig(tmp_path / "w.png")
+    assert (tmp_path / "w.png").stat().st_size > 1000
 
 
 def test_true_velocity_hook_and_metrics():

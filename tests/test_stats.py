@@ -104,6 +104,7 @@ def test_compare_runs_entry_point(tmp_path):
     assert res.returncode == 0, res.stderr
     assert "dyna_obs: 5 shared seeds" in res.stdout
     assert "only a: [4], only b: [2]" in res.stdout
+    assert (tmp_path / "cmp_dyna_obs.png").stat().st_size > 1000
     r = json.loads(out.read_text())["worlds"]["dyna_obs"]
     assert r["path"]["seeds"] == [0, 1, 3] and r["success_p_value"] == 1.0
 

@@ -62,8 +62,10 @@ def main(cfg: DictConfig) -> dict:
         raise ValueError(f"wandb.mode must be disabled, offline or online, got {raw['wandb']['mode']!r}")
 
     bar = tqdm(total=fit_cfg.steps, desc="DUNE", unit="step", disable=not raw["progress_bar"])
+    history: list[dict] = []
 
     def progress(step: int, logs: dict) -> None:
+        history.append(dict(logs, step=step))
         bar.update(step - bar.n)
         bar.set_postfix(loss=f"{logs['loss']:.2e}", dist=f"{logs['dist']:.2e}", lr=f"{logs['lr']:.1e}")
         if run is not None:
@@ -89,11 +91,21 @@ def main(cfg: DictConfig) -> dict:
         run.log({f"val/{k}": v for k, v in metrics.items()} | {"train_seconds": info["train_seconds"]})
         run.finish()
 
+    run_dir = pathlib.Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
+    (run_dir / "dune_training.json").write_text(json.dumps(history))
+    if raw["plot"] and history:
+        from mfneupan_jax.plots import training_figure  # noqa: PLC0415
+
+        training_figure(history, title=f"DUNE training ({len(robot.vertices)}-gon robot)").savefig(
+            run_dir / "dune_training.png", dpi=110)
+
     lines = [f"{'metric':<18} {'value':>12}", "-" * 31]
     lines += [f"{name:<18} {metrics[k] * 1000:>9.2f} mm" for k, name in _TABLE_KEYS]
     lines += [f"{'overestimate frac':<18} {metrics['overestimate_fraction']:>12.2e}",
               f"{'train seconds':<18} {info['train_seconds']:>12.1f}",
-              f"checkpoint: {out_dir}"]
+              f"checkpoint: {out_dir}",
+              f"training curves: {run_dir / 'dune_training.json'}"
+              + (" (+ .png)" if raw["plot"] and history else "")]
     print("\n".join(lines))
     log.info("metrics %s", json.dumps(metrics))
     return metrics

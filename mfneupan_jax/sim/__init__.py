@@ -1,4 +1,7 @@
-"""Closed-loop simulation adapters (IR-SIM). IR-SIM itself is imported only when an env is built."""
+"""Closed-loop simulation adapters (IR-SIM) and result statistics (:mod:`mfneupan_jax.sim.stats`).
+
+IR-SIM itself is imported only when an env is built.
+"""
 
 from mfneupan_jax.sim.irsim_env import (
     CONTROLLERS,

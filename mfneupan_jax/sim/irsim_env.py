@@ -506,6 +506,21 @@ def _clearance(env) -> float:
     return float(np.min(shapely.distance(env.robot.geometry, np.asarray(geoms, dtype=object))))
 
 
+def _obstacle_outlines(env) -> list[dict]:
+    """Outline (closed vertex list) and static flag of every obstacle now, for plots."""
+    out = []
+    for o in env.obstacle_list:
+        parts = getattr(o.geometry, "geoms", [o.geometry])  # multi-part geometries: each part
+        for g in parts:
+            line = g.exterior if g.geom_type == "Polygon" else g
+            if line.geom_type not in ("LineString", "LinearRing"):
+                continue  # points and other degenerate shapes are not drawn
+            xy = np.asarray(line.coords, float)
+            if len(xy) >= 2:
+                out.append({"static": bool(o.static), "outline": np.round(xy[:, :2], 3).tolist()})
+    return out
+
+
 def _point_owner(env, points: np.ndarray) -> np.ndarray:
     """Index into ``env.obstacle_list`` of the obstacle nearest to each point (-1 if none)."""
     import shapely  # noqa: PLC0415
@@ -618,6 +633,7 @@ def _run_loop(env, controller, seed, route, settings, on_step) -> dict[str, Any]
     id_counter = _IdSwitchCounter()
     have_ids = False
     trajectory = [start.tolist()] if settings.record_trajectory else None
+    start_outlines = _obstacle_outlines(env) if settings.record_trajectory else None
     pose = start
     collision_step = None
 
@@ -704,6 +720,8 @@ def _run_loop(env, controller, seed, route, settings, on_step) -> dict[str, Any]
     }
     if trajectory is not None:
         ep["trajectory"] = trajectory
+        ep["route"] = np.round(full_route.waypoints[:, :2], 3).tolist()
+        ep["obstacles"] = start_outlines
     ep["_step_ms"] = step_ms  # pooled by summarize(); dropped from the JSON by run_episodes()
     return ep
 

@@ -1,0 +1,166 @@
+"""Figures of results: closed-loop episodes, DUNE training curves, run comparisons.
+
+Each function takes plain data (the dicts the entry points write as JSON) and returns a
+``matplotlib.figure.Figure`` built without pyplot's global state, so it works headless and in
+notebooks alike; the entry points save them as PNG next to their JSON (``fig.savefig(path)``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from matplotlib.figure import Figure
+from matplotlib.patches import Patch, Rectangle
+
+__all__ = ["OUTCOME_COLORS", "outcome", "episodes_figure", "training_figure", "comparison_figure"]
+
+OUTCOME_COLORS = {"success": "tab:green", "collision": "tab:red", "timeout": "tab:orange"}
+
+
+def outcome(ep: Mapping[str, Any]) -> str:
+    """``"success"``, ``"collision"`` or ``"timeout"`` of an episode dict."""
+    return "success" if ep["success"] else "collision" if ep["collision"] else "timeout"
+
+
+def _legend_handles():
+    return [Patch(color=c, label=k) for k, c in OUTCOME_COLORS.items()]
+
+
+def episodes_figure(report: Mapping[str, Any], title: str = "") -> Figure:
+    """Trajectories and per-seed path lengths of a ``run_irsim`` report.
+
+    Left: the obstacles at the start (outlines; filled grey for static ones), the route
+    (dashed), and each episode's robot path coloured by outcome, with an ``x`` where a collision
+    ended it. Needs episodes recorded with ``record_trajectory`` (``trajectory``, ``route``,
+    ``obstacles``); episodes without them are left out of this panel. Right: path length per
+    seed, coloured by outcome.
+    """
+    eps = list(report["episodes"])
+    fig = Figure(figsize=(12, 5.2), layout="constrained")
+    ax, bx = fig.subplots(1, 2, width_ratios=[1.35, 1])
+    drawn_map = drawn_route = False
+    map_seed = None
+    for e in eps:
+        if not drawn_map and e.get("obstacles") is not None:
+            map_seed = e["seed"]
+            for o in e["obstacles"]:
+                xy = np.asarray(o["outline"], float)
+                if xy.ndim != 2 or len(xy) < 2:
+                    continue
+                if o.get("static"):
+                    ax.fill(xy[:, 0], xy[:, 1], color="0.55", lw=0)
+                else:
+                    ax.plot(xy[:, 0], xy[:, 1], color="0.65", lw=0.8)
+            drawn_map = True
+        if not drawn_route and e.get("route") is not None:
+            r = np.asarray(e["route"], float)
+            ax.plot(r[:, 0], r[:, 1], "k--", lw=1.0, label="route")
+            drawn_route = True
+    for e in eps:
+        if e.get("trajectory") is None:
+            continue
+        tr = np.asarray(e["trajectory"], float)
+        c = OUTCOME_COLORS[outcome(e)]
+        ax.plot(tr[:, 0], tr[:, 1], color=c, lw=1.2, alpha=0.85)
+        ax.plot(tr[0, 0], tr[0, 1], "o", color="k", ms=3)
+        if e["collision"]:
+            ax.plot(tr[-1, 0], tr[-1, 1], "x", color="tab:red", ms=9, mew=2)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title("robot paths" + ("" if map_seed is None else f" (obstacles of seed {map_seed} at the start)"))
+    ax.legend(handles=_legend_handles() + ax.get_legend_handles_labels()[0], fontsize=8, loc="best")
+
+    seeds = [int(e["seed"]) for e in eps]
+    lengths = [float(e["path_length_m"]) for e in eps]
+    colors = [OUTCOME_COLORS[outcome(e)] for e in eps]
+    pos = np.arange(len(eps))
+    bx.bar(pos, lengths, color=colors)
+    bx.set_xticks(pos, [str(s) for s in seeds], fontsize=7 if len(eps) > 20 else 9)
+    bx.set_xlabel("seed")
+    bx.set_ylabel("path length (m)")
+    s = report.get("summary") or {}
+    if s:
+        ci = s.get("success_rate_ci95")
+        ci_txt = f", 95% CI {ci[0]:.2f}-{ci[1]:.2f}" if ci else ""
+        bx.set_title(f"success {s['success']}/{s['episodes']}{ci_txt}; collision {s['collision']}, "
+                     f"timeout {s['timeout']}", fontsize=10)
+    bx.legend(handles=_legend_handles(), fontsize=8, loc="lower right", framealpha=0.9)
+    if title:
+        fig.suptitle(title)
+    return fig
+
+
+def training_figure(history: Sequence[Mapping[str, float]], title: str = "DUNE training") -> Figure:
+    """Loss terms (log scale) and learning rate against the step, from ``train_dune`` progress
+    records ``{"step", "loss", "mu", "dist", "lam", "obj", "lr"}``."""
+    if not history:
+        raise ValueError("training_figure: empty history")
+    steps = np.asarray([h["step"] for h in history], float)
+    fig = Figure(figsize=(8, 4.5), layout="constrained")
+    ax = fig.subplots()
+    for key in ("loss", "mu", "dist", "lam", "obj"):
+        if key in history[0]:
+            y = np.abs(np.asarray([h[key] for h in history], float))
+            ax.plot(steps, np.maximum(y, 1e-12), lw=1.5 if key == "loss" else 1.0, label=key)
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss term")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8, loc="upper right")
+    if "lr" in history[0]:
+        lx = ax.twinx()
+        lx.plot(steps, [h["lr"] for h in history], color="0.4", ls=":", label="lr")
+        lx.set_ylabel("learning rate (dotted)")
+    ax.set_title(title)
+    return fig
+
+
+def comparison_figure(result: Mapping[str, Any], name_a: str = "a", name_b: str = "b",
+                      title: str = "") -> Figure:
+    """A :func:`mfneupan_jax.sim.stats.compare_episodes` result: per-seed outcomes of both runs
+    (top) and path length of ``b`` against ``a`` on the seeds both complete (bottom)."""
+    rows = result["per_seed"]
+    fig = Figure(figsize=(max(7.0, 0.14 * len(rows) + 3), 6.5), layout="constrained")
+    ax, bx = fig.subplots(2, 1, height_ratios=[1, 2.4])
+    for i, (s, oa, ob, _, _) in enumerate(rows):
+        ax.add_patch(_rect(i, 1, OUTCOME_COLORS[oa]))
+        ax.add_patch(_rect(i, 0, OUTCOME_COLORS[ob]))
+    ax.set_xlim(-0.5, len(rows) - 0.5)
+    ax.set_ylim(-0.5, 1.5)
+    ax.set_yticks([1, 0], [name_a, name_b])
+    step = max(1, len(rows) // 30)
+    ax.set_xticks(range(0, len(rows), step), [str(rows[i][0]) for i in range(0, len(rows), step)],
+                  fontsize=8)
+    ax.set_xlabel("seed")
+    ax.set_title(f"outcomes; success differs on {len(result['only_a_success']) + len(result['only_b_success'])} "
+                 f"seeds, exact McNemar p = {result['success_p_value']:.3f}", fontsize=10)
+    ax.legend(handles=_legend_handles(), fontsize=8, ncols=3, loc="upper right",
+              bbox_to_anchor=(1.0, 1.6))
+    p = result["path"]
+    both = set(p["seeds"])
+    pa = np.asarray([r[3] for r in rows if r[0] in both])
+    pb = np.asarray([r[4] for r in rows if r[0] in both])
+    if len(pa):
+        bx.scatter(pa, pb, s=18, color="tab:blue")
+        lo, hi = float(min(pa.min(), pb.min())), float(max(pa.max(), pb.max()))
+        bx.plot([lo, hi], [lo, hi], "k--", lw=0.8, label="equal")
+        ci = p["ratio_ci"]
+        ci_txt = f" (CI {ci[0]:+.1%} .. {ci[1]:+.1%})" if ci else ""
+        bx.set_title(f"path on the {len(pa)} seeds both complete: {name_b}/{name_a} "
+                     f"{p['ratio']:+.1%}{ci_txt}", fontsize=10)
+        bx.legend(fontsize=8)
+    else:
+        bx.set_title("no seed that both complete", fontsize=10)
+    bx.set_xlabel(f"path length, {name_a} (m)")
+    bx.set_ylabel(f"path length, {name_b} (m)")
+    bx.grid(True, alpha=0.3)
+    if title:
+        fig.suptitle(title)
+    return fig
+
+
+def _rect(x, y, color):
+    return Rectangle((x - 0.45, y - 0.4), 0.9, 0.8, color=color)
