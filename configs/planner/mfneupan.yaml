@@ -41,6 +41,15 @@
 #     + stall_d_max 0.3:                                             52/8/0
 #     + two-phase candidates (turn in place 2 or 4 steps, then drive): 48/12/0  (not kept)
 #   neupan_gtvel (true velocities, single frame) + the guard:       48/12/0
+# Later session (same planner; p = exact McNemar vs the default, eval/compare_runs.py):
+#   no guard vs default: p = 0.11 (45/15 vs 51/9: not significant on 60 seeds)
+#   guard_horizon 5 / 6 / 7:                                        52/8, 48/12, 53/7 (p 1.0, 0.45, 0.69)
+#     (guard_horizon 5: seeds 0-9 10/0/0 but dyna_obs seeds 0-9 9/1/0; 0-29 29/1/0 vs 27/2/1)
+#   guard_speeds + 4.0 (fast forward escapes):                      51/9/0
+#   patch, not kept: reversing escapes scored 0.3 m lower:          49/11/0
+#   patch, not kept: escapes ranked with movers' acceleration 2 / 4 m/s^2 taken off their
+#     clearance (a tau^2 / 2):                                      42/18, 35/25 (p 0.02, <0.001)
+#   dyna_obs seeds 0-29 with stall_d_max 0.3 / 0.4:                25/4/1, 23/3/4
 # dyna_obs seeds 0-29 with the default guard: 27/2/1 (planner=neupan: 26/3/1). Differences of
 # 3-4 episodes in 60 are within noise; the guard's gain over no guard is the consistent part.
 # 7 of the 9 collisions left are movers hitting the stalled robot from behind, where the lidar
