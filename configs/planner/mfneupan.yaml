@@ -50,6 +50,9 @@
 #   patch, not kept: escapes ranked with movers' acceleration 2 / 4 m/s^2 taken off their
 #     clearance (a tau^2 / 2):                                      42/18, 35/25 (p 0.02, <0.001)
 #   dyna_obs seeds 0-29 with stall_d_max 0.3 / 0.4:                25/4/1, 23/3/4
+#   perception.process_noise 3.0 / measurement_noise 0.1 / icp_velocity_noise 0.15:
+#                                                                   47/13, 53/7, 47/13 (velocity RMSE
+#     0.61, 0.67, 0.63 m/s vs the default's 0.65: neither tracks the outcomes)
 # dyna_obs seeds 0-29 with the default guard: 27/2/1 (planner=neupan: 26/3/1). Differences of
 # 3-4 episodes in 60 are within noise; the guard's gain over no guard is the consistent part.
 # 7 of the 9 collisions left are movers hitting the stalled robot from behind, where the lidar
