@@ -49,6 +49,8 @@
 #   patch, not kept: reversing escapes scored 0.3 m lower:          49/11/0
 #   patch, not kept: escapes ranked with movers' acceleration 2 / 4 m/s^2 taken off their
 #     clearance (a tau^2 / 2):                                      42/18, 35/25 (p 0.02, <0.001)
+#     (0.5 / 1 m/s^2 in the trigger as well as the ranking:         46/14, 48/12)
+#   guard_threshold 0.15:                                           47/13/0
 #   dyna_obs seeds 0-29 with stall_d_max 0.3 / 0.4:                25/4/1, 23/3/4
 #   perception.process_noise 3.0 / measurement_noise 0.1 / icp_velocity_noise 0.15:
 #                                                                   47/13, 53/7, 47/13 (velocity RMSE
