@@ -32,8 +32,8 @@ def episodes_figure(report: Mapping[str, Any], title: str = "") -> Figure:
     """Trajectories and per-seed path lengths of a ``run_irsim`` report.
 
     Left: the obstacles at the start (outlines; filled grey for static ones), the route
-    (dashed), and each episode's robot path coloured by outcome, with an ``x`` where a collision
-    ended it. Needs episodes recorded with ``record_trajectory`` (``trajectory``, ``route``,
+    (dashed), and each episode's robot path coloured by outcome, with an ``x`` where IR-SIM first
+    flagged a collision. Needs episodes recorded with ``record_trajectory`` (``trajectory``, ``route``,
     ``obstacles``); episodes without them are left out of this panel. Right: path length per
     seed, coloured by outcome.
     """
@@ -66,7 +66,10 @@ def episodes_figure(report: Mapping[str, Any], title: str = "") -> Figure:
         ax.plot(tr[:, 0], tr[:, 1], color=c, lw=1.2, alpha=0.85)
         ax.plot(tr[0, 0], tr[0, 1], "o", color="k", ms=3)
         if e["collision"]:
-            ax.plot(tr[-1, 0], tr[-1, 1], "x", color="tab:red", ms=9, mew=2)
+            # trajectory[k] is the pose after k steps; collision_step is when IR-SIM flagged it
+            k = e.get("collision_step")
+            k = len(tr) - 1 if k is None else min(int(k), len(tr) - 1)
+            ax.plot(tr[k, 0], tr[k, 1], "x", color="tab:red", ms=9, mew=2)
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")

@@ -20,14 +20,16 @@ def _ep(seed, outcome, path, traj=True):
 
 
 def test_episodes_figure_draws_each_path_in_its_outcome_colour(tmp_path):
-    eps = [_ep(0, "S", 10.0), _ep(1, "C", 4.0), _ep(2, "T", 7.0), _ep(3, "S", 9.0, traj=False)]
+    eps = [_ep(0, "S", 10.0), dict(_ep(1, "C", 4.0), collision_step=4), _ep(2, "T", 7.0),
+           _ep(3, "S", 9.0, traj=False)]
     summary = {"episodes": 4, "success": 2, "collision": 1, "timeout": 1, "success_rate_ci95": [0.15, 0.85]}
     fig = episodes_figure({"episodes": eps, "summary": summary})
     ax, bx = fig.axes[:2]
     colours = [ln.get_color() for ln in ax.lines if ln.get_linestyle() == "-" and ln.get_marker() in ("None", "")]
     # the moving obstacle's outline (grey), then one path per recorded episode
     assert colours[-3:] == [OUTCOME_COLORS["success"], OUTCOME_COLORS["collision"], OUTCOME_COLORS["timeout"]]
-    assert sum(ln.get_marker() == "x" for ln in ax.lines) == 1  # the collision's end
+    (mark,) = [ln for ln in ax.lines if ln.get_marker() == "x"]  # where the collision was flagged
+    np.testing.assert_allclose([mark.get_xdata()[0], mark.get_ydata()[0]], [4.0 * 0.4, 1.0])
     assert len(ax.patches) == 1  # the static obstacle, filled
     bars = bx.patches
     assert [b.get_height() for b in bars] == [10.0, 4.0, 7.0, 9.0]
