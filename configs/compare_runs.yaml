@@ -6,5 +6,5 @@ planner_b: null
 confidence: 0.95    # Wilson and bootstrap interval level
 bootstrap: 2000     # resamples for the path-ratio interval (0: none)
 seed: 0             # bootstrap generator seed
-out: null           # JSON path; default <hydra run dir>/compare.json
+out: null           # JSON path (+ .csv of the per-seed rows); default <hydra run dir>/compare.json
 plot: true          # one PNG per world beside it: <out>_<world>.png

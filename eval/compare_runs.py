@@ -9,11 +9,13 @@ matched by world; ``planner_a`` / ``planner_b`` pick the planner where a suite f
 several). For each world it prints success / collision / timeout with Wilson intervals, the
 seeds on which the two runs disagree with the exact McNemar p-value, and the ratio of total path
 lengths on the seeds both complete with a bootstrap interval (``mfneupan_jax.sim.stats``). Writes
-the comparison as JSON and, per world, a PNG (outcomes per seed, path of b against a).
+the comparison as JSON, the per-seed outcomes and paths as CSV and, per world, a PNG (outcomes
+per seed, path of b against a).
 """
 
 from __future__ import annotations
 
+import csv
 import json
 import pathlib
 
@@ -108,7 +110,12 @@ def main(cfg: DictConfig) -> dict:
     out = _abs(raw["out"]) if raw["out"] else pathlib.Path(HydraConfig.get().runtime.output_dir) / "compare.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"a": str(pa), "b": str(pb), "worlds": res}, indent=1))
-    written = [out]
+    with open(out.with_suffix(".csv"), "w", newline="") as f:
+        wr = csv.writer(f)
+        wr.writerow(["world", "seed", "outcome_a", "outcome_b", "path_m_a", "path_m_b"])
+        for w, r in res.items():
+            wr.writerows([w, *row] for row in r["per_seed"])
+    written = [out, out.with_suffix(".csv")]
     if raw["plot"]:
         from mfneupan_jax.plots import comparison_figure  # noqa: PLC0415
 

@@ -105,6 +105,9 @@ def test_compare_runs_entry_point(tmp_path):
     assert "dyna_obs: 5 shared seeds" in res.stdout
     assert "only a: [4], only b: [2]" in res.stdout
     assert (tmp_path / "cmp_dyna_obs.png").stat().st_size > 1000
+    rows = (tmp_path / "cmp.csv").read_text().splitlines()
+    assert rows[0] == "world,seed,outcome_a,outcome_b,path_m_a,path_m_b"
+    assert rows[3] == "dyna_obs,2,collision,success,12.0,13.0"
     r = json.loads(out.read_text())["worlds"]["dyna_obs"]
     assert r["path"]["seeds"] == [0, 1, 3] and r["success_p_value"] == 1.0
 
