@@ -796,28 +796,7 @@ def step(
     is_arrived = path_lib.arrived(
         state.path, pose, ref.progress, cfg.arrive_threshold, cfg.arrive_progress_margin
     )
-    next_valid = step_valid[1]
     thr = cfg.collision_threshold
-    # Predicted clearance one step ahead (points moved by dt v): NRMP's obstacle rows model the
-    # position only, so a turn that swings a corner into an obstacle must be caught here.
-    predicted = _min_clearance(dune, unicycle_step(pose, action, dt)[None], world[1], next_valid)[0]
-    danger = jnp.minimum(min_distance, predicted) < thr
-    floor = jnp.minimum(min_distance, thr)
-
-    def escape(action):
-        capped = action.at[0].set(jnp.clip(action[0], -cfg.escape_speed, cfg.escape_speed))
-        e, wc = cfg.escape_speed, cfg.w_clip
-        cands = jnp.stack(
-            [capped, jnp.array([e, 0.0]), jnp.array([-e, 0.0]), jnp.array([0.0, wc]),
-             jnp.array([0.0, -wc]), jnp.zeros((2,))]
-        ).astype(dtype)
-        nxt = unicycle_step(jnp.broadcast_to(pose, (cands.shape[0], 3)), cands, dt)
-        clear = _min_clearance(dune, nxt, world[1], next_valid)
-        ok = clear[0] >= floor
-        best = jnp.argmax(clear[1:]) + 1
-        choice = jnp.where(ok, 0, best)
-        return cands[choice], choice > 0, choice == cands.shape[0] - 1
-
     u_next, s_next = sol.u, s_opt
     if cfg.guard_horizon > 0:
         # Guard ("Stop / escape policy"): the executed plan checked over the next guard_horizon
@@ -855,6 +834,28 @@ def step(
             (u_plan, s_plan, plan_clear),
         )
     else:
+        # Predicted clearance one step ahead (points moved by dt v): NRMP's obstacle rows model
+        # the position only, so a turn that swings a corner into an obstacle must be caught here.
+        next_valid = step_valid[1]
+        predicted = _min_clearance(
+            dune, unicycle_step(pose, action, dt)[None], world[1], next_valid)[0]
+        danger = jnp.minimum(min_distance, predicted) < thr
+        floor = jnp.minimum(min_distance, thr)
+
+        def escape(action):
+            capped = action.at[0].set(jnp.clip(action[0], -cfg.escape_speed, cfg.escape_speed))
+            e, wc = cfg.escape_speed, cfg.w_clip
+            cands = jnp.stack(
+                [capped, jnp.array([e, 0.0]), jnp.array([-e, 0.0]), jnp.array([0.0, wc]),
+                 jnp.array([0.0, -wc]), jnp.zeros((2,))]
+            ).astype(dtype)
+            nxt = unicycle_step(jnp.broadcast_to(pose, (cands.shape[0], 3)), cands, dt)
+            clear = _min_clearance(dune, nxt, world[1], next_valid)
+            ok = clear[0] >= floor
+            best = jnp.argmax(clear[1:]) + 1
+            choice = jnp.where(ok, 0, best)
+            return cands[choice], choice > 0, choice == cands.shape[0] - 1
+
         action, escaped, stop_now = lax.cond(
             danger & ~is_arrived, escape, lambda a: (a, jnp.array(False), jnp.array(False)),
             action
