@@ -14,14 +14,11 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch, Rectangle
 
+from mfneupan_jax.sim.stats import outcome
+
 __all__ = ["OUTCOME_COLORS", "outcome", "episodes_figure", "training_figure", "comparison_figure"]
 
 OUTCOME_COLORS = {"success": "tab:green", "collision": "tab:red", "timeout": "tab:orange"}
-
-
-def outcome(ep: Mapping[str, Any]) -> str:
-    """``"success"``, ``"collision"`` or ``"timeout"`` of an episode dict."""
-    return "success" if ep["success"] else "collision" if ep["collision"] else "timeout"
 
 
 def _legend_handles():

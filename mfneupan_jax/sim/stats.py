@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["wilson_interval", "mcnemar_exact", "compare_episodes"]
+__all__ = ["outcome", "wilson_interval", "mcnemar_exact", "compare_episodes"]
 
 
 def wilson_interval(k: int, n: int, confidence: float = 0.95) -> tuple[float, float] | None:
@@ -73,7 +73,8 @@ def mcnemar_exact(b: int, c: int) -> float:
     return min(1.0, 2.0 * tail)
 
 
-def _outcome(e: Mapping[str, Any]) -> str:
+def outcome(e: Mapping[str, Any]) -> str:
+    """``"success"``, ``"collision"`` or ``"timeout"`` of an episode dict."""
     return "success" if e["success"] else "collision" if e["collision"] else "timeout"
 
 
@@ -122,7 +123,7 @@ def compare_episodes(
         k_s = sum(bool(E[s]["success"]) for s in seeds)
         k_c = sum(bool(E[s]["collision"]) for s in seeds)
         return {"episodes": n, "success": k_s, "collision": k_c,
-                "timeout": sum(_outcome(E[s]) == "timeout" for s in seeds),
+                "timeout": sum(outcome(E[s]) == "timeout" for s in seeds),
                 "success_rate_ci": wilson_interval(k_s, n, confidence),
                 "collision_rate_ci": wilson_interval(k_c, n, confidence)}
 
@@ -159,6 +160,6 @@ def compare_episodes(
         "only_b_collision": cb,
         "collision_p_value": mcnemar_exact(len(ca), len(cb)),
         "path": path,
-        "per_seed": [(s, _outcome(A[s]), _outcome(B[s]), float(A[s]["path_length_m"]),
+        "per_seed": [(s, outcome(A[s]), outcome(B[s]), float(A[s]["path_length_m"]),
                       float(B[s]["path_length_m"])) for s in seeds],
     }
