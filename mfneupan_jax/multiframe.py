@@ -56,7 +56,9 @@ __all__ = [
     "bench_perception",
     "MfNeuPAN",
     "MfNeuPANController",
+    "MfNeuPANOracleController",
     "irsim_controller",
+    "irsim_oracle_controller",
 ]
 
 logger = logging.getLogger(__name__)
@@ -192,14 +194,17 @@ def assemble(cfg: MultiFrameConfig, qcfg: PredictionConfig, per: PerceptionOutpu
 
 
 def perceive_predict(pcfg: PerceptionConfig, qcfg: PredictionConfig, mcfg: MultiFrameConfig,
-                     state: PerceptionState, key, cloud, cloud_mask, pose):
+                     state: PerceptionState, key, cloud, cloud_mask, pose, true_velocities=None):
     """Perception, prediction and assembly of one frame (pure; jit with the configs static).
+
+    ``true_velocities`` (``(N, 2)`` per input row, simulation only) replaces the estimated point
+    velocities: the oracle ablation of :func:`mfneupan_jax.perception.perceive`.
 
     Returns:
       ``(new_state, new_key, MultiFrameSet, PerceptionOutput, Prediction)``.
     """
     pose = jnp.asarray(pose, jnp.float32)
-    state, per = perception_lib.perceive(pcfg, state, cloud, cloud_mask, pose)
+    state, per = perception_lib.perceive(pcfg, state, cloud, cloud_mask, pose, true_velocities)
     key, sub = jax.random.split(key)
     speed = _speed(per.velocities)
     moving = per.mask & (speed > qcfg.speed_threshold)
@@ -300,11 +305,12 @@ def bench_perception(
 
 
 def _mf_planner_step(leaves, treedef, plcfg, pcfg, qcfg, mcfg, pstate, plstate, key, cloud, cmask,
-                     pose):
+                     pose, true_velocities=None):
     from mfneupan_jax import planner as planner_lib  # noqa: PLC0415
 
     pparams = jax.tree.unflatten(treedef, leaves)  # flat: see planner._step_flat_jit
-    pstate, key, mf, per, pred = perceive_predict(pcfg, qcfg, mcfg, pstate, key, cloud, cmask, pose)
+    pstate, key, mf, per, pred = perceive_predict(pcfg, qcfg, mcfg, pstate, key, cloud, cmask, pose,
+                                                  true_velocities)
     # virtual points already sit at future positions: the planner does not move them again
     vel = jnp.where((mf.source == 2)[:, None], 0.0, mf.velocities) if mcfg.planner_velocities else None
     out = planner_lib.step(pparams, plcfg, plstate, pose, mf.points, mf.mask, vel, mf.weights,
@@ -393,7 +399,7 @@ class MfNeuPAN:
         self.planner.reset(_check_pose(pose))
         self.reset_perception(seed)
 
-    def step(self, pose, points, mask=None, frame: str = "world"):
+    def step(self, pose, points, mask=None, frame: str = "world", true_velocities=None):
         """One control step from raw points.
 
         Args:
@@ -402,6 +408,9 @@ class MfNeuPAN:
             (and counted).
           mask: optional ``(N,)`` bool.
           frame: ``"world"`` (2-D only) or ``"sensor"`` (the perception config's sensor mount).
+          true_velocities: optional ``(N, 2)`` world-frame velocities of the points, for the
+            oracle ablation in simulation only (:func:`perceive_predict`); ``None`` (the planner
+            proper) estimates them from the points.
 
         Returns:
           ``(PlannerOutput, diagnostics)``; diagnostics hold numpy arrays: the perceived points
@@ -417,6 +426,16 @@ class MfNeuPAN:
         if frame not in ("world", "sensor"):
             raise ValueError(f"frame must be 'world' or 'sensor', got {frame!r}")
         pts, m, n_sub = perception_lib.pad_points(points, self.multiframe_cfg.max_input_points, mask)
+        tv = None
+        if true_velocities is not None:
+            n_in = np.asarray(points, np.float32).reshape(-1, pts.shape[1]).shape[0]
+            tv_in = np.asarray(true_velocities, np.float32)
+            if tv_in.size == 0 and n_in == 0:
+                tv_in = tv_in.reshape(0, 2)
+            if tv_in.shape != (n_in, 2):
+                raise ValueError(f"true_velocities must have shape ({n_in}, 2), got {tv_in.shape}")
+            # same rows as the points (pad_points subsamples with the same stride)
+            tv, _, _ = perception_lib.pad_points(tv_in, self.multiframe_cfg.max_input_points)
         if frame == "world":
             if pts.shape[1] != 2:
                 raise ValueError("world-frame input must be 2-D points (N, 2)")
@@ -435,7 +454,7 @@ class MfNeuPAN:
         out, self.perception_state, self.key, mf, per = _mf_planner_step_jit(
             *self.planner.flat_params, self.planner.cfg, self.perception_cfg, self.prediction_cfg,
             self.multiframe_cfg, self.perception_state, self.planner.state, self.key,
-            np.asarray(pts), np.asarray(m), np.asarray(pose, np.float32),
+            np.asarray(pts), np.asarray(m), np.asarray(pose, np.float32), tv,
         )
         self.planner.state = out.state
         per_np = jax.tree.map(np.asarray, per)
@@ -488,11 +507,14 @@ class MfNeuPANController:
                          min_radius=float(min_radius))
         self.mf.reset(np.asarray(pose, np.float64))
 
+    def _step(self, obs, pts):
+        return self.mf.step(obs.pose, pts)
+
     def act(self, obs):
         from mfneupan_jax.sim.irsim_env import ControlResult  # noqa: PLC0415
 
         pts = np.asarray(obs.points, np.float64).reshape(-1, 2)
-        out, diag = self.mf.step(obs.pose, pts)
+        out, diag = self._step(obs, pts)
         vel, ids = _per_input(diag, pts.shape[0], pts)
         extra = {
             "stopped": bool(out.stopped),
@@ -507,6 +529,23 @@ class MfNeuPANController:
         return ControlResult(np.asarray(out.action, np.float64), bool(out.arrived), extra)
 
 
+class MfNeuPANOracleController(MfNeuPANController):
+    """Oracle ablation (``planner=mfneupan_gtvel``, simulation only): :class:`MfNeuPANController`
+    with the simulator's true point velocities in place of the estimated ones
+    (``MfNeuPAN.step(true_velocities=...)``); clustering, tracking, history and the planner are
+    unchanged. It measures how much of the remaining failure is velocity estimation error."""
+
+    uses_true_velocities = True
+
+    def _step(self, obs, pts):
+        return self.mf.step(obs.pose, pts, true_velocities=obs.velocities)
+
+
 def irsim_controller(planner_cfg, robot_cfg=None):
     """Registry factory for ``planner=mfneupan`` (``"mfneupan_jax.multiframe:irsim_controller"``)."""
     return MfNeuPANController(planner_cfg, robot_cfg)
+
+
+def irsim_oracle_controller(planner_cfg, robot_cfg=None):
+    """Registry factory for ``planner=mfneupan_gtvel`` (true velocities; evaluation only)."""
+    return MfNeuPANOracleController(planner_cfg, robot_cfg)

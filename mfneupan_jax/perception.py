@@ -752,7 +752,8 @@ def init_state(cfg: PerceptionConfig) -> PerceptionState:
     )
 
 
-def perceive(cfg: PerceptionConfig, state: PerceptionState, cloud, cloud_mask, pose):
+def perceive(cfg: PerceptionConfig, state: PerceptionState, cloud, cloud_mask, pose,
+             true_velocities=None):
     """One perception frame.
 
     Args:
@@ -762,6 +763,10 @@ def perceive(cfg: PerceptionConfig, state: PerceptionState, cloud, cloud_mask, p
         ``cloud_mask`` is false (NaN allowed).
       cloud_mask: ``(N,)`` bool.
       pose: ``(3,)`` robot pose ``[x, y, th]``, world frame.
+      true_velocities: optional ``(N, 2)`` world-frame velocities of the input rows, for oracle
+        ablations in simulation only: each kept point then carries the velocity of its input row
+        (non-finite values become zero) instead of its track's estimate, and so does the history;
+        clustering and tracking run unchanged.
 
     Returns:
       ``(new_state, PerceptionOutput)``.
@@ -779,6 +784,11 @@ def perceive(cfg: PerceptionConfig, state: PerceptionState, cloud, cloud_mask, p
                          f"{cloud_mask.dtype}{cloud_mask.shape}")
     if pose.shape != (3,):
         raise ValueError(f"perceive: pose must have shape (3,), got {pose.shape}")
+    if true_velocities is not None:
+        true_velocities = jnp.asarray(true_velocities, jnp.float32)
+        if true_velocities.shape != (cloud.shape[0], 2):
+            raise ValueError(f"perceive: true_velocities must have shape ({cloud.shape[0]}, 2), "
+                             f"got {true_velocities.shape}")
     pose = pose.astype(jnp.float32)
     pts, msk, src, counts = preprocess(cfg, cloud, cloud_mask, pose)
     labels, _ = dbscan(pts, msk, cfg.eps, cfg.min_pts)
@@ -800,6 +810,9 @@ def perceive(cfg: PerceptionConfig, state: PerceptionState, cloud, cloud_mask, p
     slot = jnp.where(in_c, cluster_track[jnp.clip(labels, 0, C - 1)], -1)
     has = slot >= 0
     vel = jnp.where(has[:, None], v_track[jnp.maximum(slot, 0)], 0.0)
+    if true_velocities is not None:  # oracle ablation (docstring)
+        tv = true_velocities[jnp.maximum(src, 0)]
+        vel = jnp.where(jnp.all(jnp.isfinite(tv), axis=1)[:, None], tv, 0.0)
     vel = jnp.where(msk[:, None], vel, 0.0)
     point_id = jnp.where(has, tracks.track_id[jnp.maximum(slot, 0)], -1)
     world = jnp.where(msk[:, None], world, 0.0)

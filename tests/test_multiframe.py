@@ -221,3 +221,37 @@ def test_run_irsim_prediction_override_composes(mode):
     assert nested["planner"]["prediction"]["mode"] == expect
     assert cfg("planner=mfneupan")["planner"]["prediction"]["mode"] == "none"  # the default
     assert "prediction" not in cfg("planner=neupan", f"prediction={mode}")["planner"]
+
+
+def test_oracle_controller_feeds_true_velocities_and_registry():
+    """``planner=mfneupan_gtvel`` asks for true velocities and hands them to perception; the
+    config equals planner/mfneupan's; mismatched velocity arrays raise."""
+    pytest.importorskip("flax")
+    import pathlib
+    from types import SimpleNamespace
+
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from mfneupan_jax.sim import irsim_env as ie
+
+    configs = pathlib.Path(__file__).resolve().parents[1] / "configs"
+    with initialize_config_dir(config_dir=str(configs), version_base=None):
+        a = OmegaConf.to_container(compose("run_irsim", ["planner=mfneupan"]), resolve=True)
+        b = OmegaConf.to_container(compose("run_irsim", ["planner=mfneupan_gtvel"]), resolve=True)
+    assert a["planner"] == b["planner"]
+    ctrl = ie.make_controller("mfneupan_gtvel", b["planner"], b["robot"])
+    plain = ie.make_controller("mfneupan", a["planner"], a["robot"])
+    assert ctrl.uses_true_velocities and not plain.uses_true_velocities
+    route = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
+    for c in (ctrl, plain):
+        c.reset(np.zeros(3), route, "line", 1.0)
+    rng = np.random.default_rng(0)
+    pts = np.concatenate([_blob([4.0, 1.5], rng), _blob([6.0, -1.5], rng)])
+    vel = np.tile([0.7, -0.2], (len(pts), 1))
+    obs = SimpleNamespace(pose=np.zeros(3), points=pts, velocities=vel, step_index=0, dt=0.1)
+    r_gt, r_est = ctrl.act(obs), plain.act(obs)
+    np.testing.assert_allclose(r_gt.extra["point_velocities"], vel, atol=1e-6)
+    assert np.all(r_est.extra["point_velocities"] == 0.0)  # one frame: nothing estimated yet
+    with pytest.raises(ValueError, match="true_velocities"):
+        ctrl.mf.step(np.zeros(3), pts, true_velocities=vel[:-1])

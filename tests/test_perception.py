@@ -395,3 +395,35 @@ def test_registration_covariance_follows_the_constrained_directions():
     _, _, cov_c = _icp_one_track(cfg, corner, corner + cfg.dt * v_true, (0.0, 0.0))
     ev = np.linalg.eigvalsh(np.asarray(cov_c)[0])
     assert ev.max() < 2.0 * s2 and ev.min() > 0.5 * s2
+
+
+def test_true_velocities_oracle_replaces_only_the_point_velocities():
+    """``true_velocities`` (simulation-only ablation): each kept point carries its input row's
+    velocity (non-finite -> 0), also in the history; clustering and tracking are unchanged."""
+    cfg = P.PerceptionConfig()
+    rng = np.random.default_rng(1)
+    s_est = s_tv = P.init_state(cfg)
+    pose = jnp.zeros(3)
+    for k in range(6):
+        a = _blob([3.0 + 0.1 * k, 1.0], rng)
+        b = _blob([5.0, -2.0], rng)
+        pts = np.concatenate([a, b])
+        tv = np.concatenate([np.tile([1.0, 0.0], (len(a), 1)), np.tile([0.0, 0.0], (len(b), 1))])
+        tv[3] = np.nan
+        cloud, m = _pad(pts)
+        tv_pad = np.zeros((128, 2), np.float32)
+        tv_pad[: len(tv)] = tv
+        s_est, o_est = _perceive(cfg, s_est, cloud, m, pose)
+        s_tv, o_tv = _perceive(cfg, s_tv, cloud, m, pose, jnp.asarray(tv_pad))
+    o_est, o_tv = jax.tree.map(np.asarray, (o_est, o_tv))
+    src = o_tv.source_index[o_tv.mask]
+    expect = np.nan_to_num(tv[src], nan=0.0)
+    expect[np.isnan(tv[src]).any(1)] = 0.0
+    np.testing.assert_array_equal(o_tv.velocities[o_tv.mask], expect)
+    np.testing.assert_array_equal(o_tv.labels, o_est.labels)
+    np.testing.assert_array_equal(o_tv.point_track_id, o_est.point_track_id)
+    np.testing.assert_allclose(o_tv.track_positions, o_est.track_positions)
+    hist = np.asarray(s_tv.history_velocities[0])[np.asarray(s_tv.history_mask[0])]
+    np.testing.assert_array_equal(hist, o_tv.velocities[o_tv.mask])
+    with pytest.raises(ValueError, match="true_velocities"):
+        P.perceive(cfg, s_tv, cloud, m, pose, jnp.zeros((5, 2)))

@@ -248,6 +248,7 @@ register_controller("neupan", _neupan_factory)
 register_controller("neupan_gtvel", _neupan_gtvel_factory)
 # perception + prediction + planner from raw points (issue 3), imported on first use
 register_controller("mfneupan", "mfneupan_jax.multiframe:irsim_controller")
+register_controller("mfneupan_gtvel", "mfneupan_jax.multiframe:irsim_oracle_controller")
 
 
 # --------------------------------------------------------------------------------------------
