@@ -59,6 +59,16 @@
 # 3-4 episodes in 60 are within noise; the guard's gain over no guard is the consistent part.
 # 7 of the 9 collisions left are movers hitting the stalled robot from behind, where the lidar
 # does not see.
+# Information oracles (at ffe69a9, dyna_non_obs seeds 0-59; README "Where the remaining failures
+# come from"; 360: the world's lidar angle_range 6.2831852, number 200, with
+# perception.fov_half_angle=3.1415926 multiframe.max_input_points=200 perception.max_points=256):
+#   planner=mfneupan_gtvel (true point velocities):                 52/8/0  (p 1.0)
+#     + perception.history_len 30:                                   54/6/0  (p 0.55)
+#   360-degree lidar, estimated velocities:                          53/7/0  (p 0.73)
+#   360-degree lidar + true velocities:                              58/2/0  (p 0.016)
+#   ref_speed 5:                                                     54/6/0  (p 0.45; dyna_obs 0-29
+#     24/5/1 vs 27/2/1, paths +6 % vs neupan: not kept)
+#   dyna_obs seeds 0-29, planner=mfneupan_gtvel:                     23/6/1
 defaults:
   - neupan
   - /perception@perception: default
