@@ -27,7 +27,8 @@ The planner receives zero point velocities (the motion is in the virtual points)
 ``planner_velocities`` is set; then current and history points carry their estimated velocity
 (the planner moves them by ``t dt v`` at step ``t``), virtual points zero. :func:`perceive_predict` is the pure perception + prediction +
 assembly step; :class:`MfNeuPAN` runs it and the planner step in one jitted call from raw points
-only -- the simulator's true velocities never enter it.
+only -- the simulator's true velocities never enter it, except through the explicit
+``true_velocities`` argument of the oracle ablation (``planner=mfneupan_gtvel``, evaluation only).
 """
 
 from __future__ import annotations
