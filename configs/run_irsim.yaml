@@ -31,3 +31,11 @@ log_level: ERROR       # IR-SIM's own logger
 # IR-SIM 2.12.0 reports phantom lidar hits for polygons with a repeated vertex (its random_shape
 # polygons); true: re-cast such returns exactly (counted per episode as phantom_returns).
 repair_phantom_returns: true
+# Sensing ablation: override the robot lidar2d of the world (a patched copy goes to
+# <run dir>/worlds/<world>/env.yaml); null keeps the world's value. A 360-degree lidar:
+#   lidar.angle_range=6.2831852 lidar.number=200 planner.perception.fov_half_angle=3.1415926
+#   (with planner=mfneupan also planner.multiframe.max_input_points=200 planner.perception.max_points=256)
+lidar:
+  angle_range: null   # rad, centred on the heading
+  number: null        # beams
+  range_max: null     # m

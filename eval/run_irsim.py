@@ -4,6 +4,8 @@
     python eval/run_irsim.py world=../shared/anchors/irsim_worlds/dyna_obs/env.yaml \
         route=../shared/anchors/irsim_worlds/dyna_obs/reference_planner.yaml planner=neupan_gtvel
     python eval/run_irsim.py world=small episodes=1 save_gif=true
+    python eval/run_irsim.py world=... lidar.angle_range=6.2831852 lidar.number=200 \
+        planner.perception.fov_half_angle=3.1415926   # a 360-degree lidar (sensing ablation)
 
 Writes a JSON {"episodes", "summary", "settings"}, a CSV and a PNG (robot paths and path length
 per seed, coloured by outcome; ``plot=false`` skips it) beside it, and prints a table.
@@ -55,6 +57,10 @@ def main(cfg: DictConfig) -> dict:
     )
     route = sim.load_route(_abs(raw["route"])) if raw["route"] else None
     world_tag = world.parent.name if world.stem == "env" else world.stem
+    world_source = world
+    lidar = {k: v for k, v in (raw.get("lidar") or {}).items() if v is not None}
+    if lidar:  # sensing ablation: a patched copy of the world in the run directory
+        world = sim.with_lidar(world, pathlib.Path(HydraConfig.get().runtime.output_dir) / "worlds", **lidar)
     out = _abs(raw["out"]) if raw["out"] else pathlib.Path(HydraConfig.get().runtime.output_dir) / (
         f"irsim_{world_tag}_{name}.json"
     )
@@ -98,6 +104,8 @@ def main(cfg: DictConfig) -> dict:
 
     report["settings"] = {
         "world": str(world),
+        "world_source": str(world_source),
+        "lidar": lidar or None,
         "route": str(_abs(raw["route"])) if raw["route"] else None,
         "controller": name,
         "seeds": seeds,

@@ -385,3 +385,30 @@ def test_short_episode_real_planner_and_gtvel_config():
     ep = report["episodes"][0]
     assert ep["success"] and not ep["collision"], ep
     assert 7.9 < ep["path_length_m"] < 9.0 and ep["min_clearance_m"] > 1.0
+
+
+def test_with_lidar_patches_only_the_robot_lidar(tmp_path):
+    """``with_lidar`` (run_irsim's ``lidar.*`` sensing ablation): a copy of the world with the
+    robot's lidar2d changed; the built scene scans 360 degrees with the new beam count."""
+    src = WORLDS / "small.yaml"
+    dst = ie.with_lidar(src, tmp_path, angle_range=2 * math.pi, number=200, range_max=None)
+    assert dst == tmp_path / "small" / "env.yaml"
+    a, b = _load_yaml(src), _load_yaml(dst)
+    lid_a, lid_b = a["robot"][0]["sensors"][0], b["robot"][0]["sensors"][0]
+    assert lid_b["angle_range"] == pytest.approx(2 * math.pi) and lid_b["number"] == 200
+    assert {k: v for k, v in lid_b.items() if k not in ("angle_range", "number")} == {
+        k: v for k, v in lid_a.items() if k not in ("angle_range", "number")}
+    assert {k: v for k, v in b.items() if k != "robot"} == {k: v for k, v in a.items() if k != "robot"}
+    env = ie.make_env(dst, 0)
+    try:
+        scan = env.get_lidar_scan()
+        assert len(scan["ranges"]) == 200
+        assert scan["angle_max"] - scan["angle_min"] == pytest.approx(2 * math.pi, abs=1e-6)
+    finally:
+        env.end(0)
+    with pytest.raises(ValueError, match="unknown lidar keys"):
+        ie.with_lidar(src, tmp_path, fov=1.0)
+    with pytest.raises(ValueError, match="positive"):
+        ie.with_lidar(src, tmp_path, number=0)
+    with pytest.raises(ValueError, match="integer"):
+        ie.with_lidar(src, tmp_path, number=10.5)

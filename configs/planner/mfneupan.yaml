@@ -60,7 +60,7 @@
 # 7 of the 9 collisions left are movers hitting the stalled robot from behind, where the lidar
 # does not see.
 # Information oracles (at ffe69a9, dyna_non_obs seeds 0-59; README "Where the remaining failures
-# come from"; 360: the world's lidar angle_range 6.2831852, number 200, with
+# come from"; 360: run_irsim lidar.angle_range=6.2831852 lidar.number=200 with
 # perception.fov_half_angle=3.1415926 multiframe.max_input_points=200 perception.max_points=256):
 #   planner=mfneupan_gtvel (true point velocities):                 52/8/0  (p 1.0)
 #     + perception.history_len 30:                                   54/6/0  (p 0.55)

@@ -69,6 +69,7 @@ __all__ = [
     "load_route",
     "build_route",
     "resolve_world",
+    "with_lidar",
     "scan_to_world_points",
     "make_env",
     "EpisodeSettings",
@@ -342,6 +343,47 @@ def resolve_world(world: str | os.PathLike, worlds_dir: str | os.PathLike | None
         return p.resolve()
     names = sorted(q.stem for q in Path(worlds_dir).glob("*.yaml")) if worlds_dir else []
     raise FileNotFoundError(f"world {str(world)!r} is neither a YAML file nor a shipped world {names}")
+
+
+_LIDAR_KEYS = ("angle_range", "number", "range_max")
+
+
+def with_lidar(world: str | os.PathLike, out_dir: str | os.PathLike, **lidar: Any) -> Path:
+    """A copy of a world YAML whose robot ``lidar2d`` sensor has the given settings.
+
+    ``lidar`` keys: ``angle_range`` (rad, centred on the heading), ``number`` (beams),
+    ``range_max`` (m); ``None`` values are left as they are. The copy is written to
+    ``out_dir/<name>/env.yaml``, where ``<name>`` is the world's tag (the directory of an
+    ``env.yaml``, else the file stem), so reports keep the world's name. Everything else in the
+    world is unchanged. Used for sensing ablations, e.g. a 360-degree lidar
+    (``angle_range=2 pi``).
+
+    Raises:
+      ValueError: an unknown key, a non-positive value, or a world whose robot has no lidar2d.
+    """
+    unknown = sorted(set(lidar) - set(_LIDAR_KEYS))
+    if unknown:
+        raise ValueError(f"with_lidar: unknown lidar keys {unknown}; known: {list(_LIDAR_KEYS)}")
+    changes = {k: v for k, v in lidar.items() if v is not None}
+    for k, v in changes.items():
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            raise ValueError(f"with_lidar: {k} must be a positive number, got {v!r}")
+        if k == "number" and int(v) != v:
+            raise ValueError(f"with_lidar: number must be an integer, got {v!r}")
+    src = Path(world)
+    data = yaml.safe_load(src.read_text())
+    robots = data.get("robot") if isinstance(data, dict) else None
+    robots = robots if isinstance(robots, list) else [robots] if isinstance(robots, dict) else []
+    sensors = [s for s in (robots[0].get("sensors") or []) if s.get("type") == "lidar2d"] if robots else []
+    if not sensors:
+        raise ValueError(f"with_lidar: {src}: the first robot has no lidar2d sensor")
+    for k, v in changes.items():
+        sensors[0][k] = int(v) if k == "number" else float(v)
+    tag = src.parent.name if src.stem == "env" else src.stem
+    dst = Path(out_dir) / tag / "env.yaml"
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    dst.write_text(yaml.safe_dump(data, sort_keys=False))
+    return dst
 
 
 # --------------------------------------------------------------------------------------------
