@@ -24,6 +24,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import get_original_cwd
 from omegaconf import DictConfig, OmegaConf
 
+from mfneupan_jax.sim.irsim_env import world_tag
 from mfneupan_jax.sim.stats import compare_episodes
 
 
@@ -55,9 +56,8 @@ def load_runs(path: pathlib.Path, planner: str | None) -> dict[str, list]:
             out[c["world"]] = c["episodes"]
         return out
     if "episodes" in data:
-        # the world's tag as run_irsim.py names it (an IR-SIM example's env.yaml: its folder)
-        world = pathlib.Path(str((data.get("settings") or {}).get("world", path.stem)))
-        return {world.parent.name if world.stem == "env" else world.stem: data["episodes"]}
+        # the world's name as run_irsim.py reports it
+        return {world_tag(str((data.get("settings") or {}).get("world", path.stem))): data["episodes"]}
     raise ValueError(f"{path}: not a run_irsim.py or run_suite.py results file (no 'episodes' or 'cells')")
 
 

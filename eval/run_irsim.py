@@ -56,7 +56,7 @@ def main(cfg: DictConfig) -> dict:
         _abs(world_arg) if _abs(world_arg).is_file() else world_arg, ROOT / "configs" / "worlds"
     )
     route = sim.load_route(_abs(raw["route"])) if raw["route"] else None
-    world_tag = world.parent.name if world.stem == "env" else world.stem
+    world_tag = sim.world_tag(world)
     world_source = world
     lidar = {k: v for k, v in (raw.get("lidar") or {}).items() if v is not None}
     if lidar:  # sensing ablation: a patched copy of the world in the run directory

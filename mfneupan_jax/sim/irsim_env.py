@@ -69,6 +69,7 @@ __all__ = [
     "load_route",
     "build_route",
     "resolve_world",
+    "world_tag",
     "with_lidar",
     "scan_to_world_points",
     "make_env",
@@ -345,6 +346,13 @@ def resolve_world(world: str | os.PathLike, worlds_dir: str | os.PathLike | None
     raise FileNotFoundError(f"world {str(world)!r} is neither a YAML file nor a shipped world {names}")
 
 
+def world_tag(world: str | os.PathLike) -> str:
+    """The name reports use for a world file: the folder of an ``env.yaml`` (the IR-SIM
+    examples' layout), else the file stem."""
+    p = Path(world)
+    return p.parent.name if p.stem == "env" else p.stem
+
+
 _LIDAR_KEYS = ("angle_range", "number", "range_max")
 
 
@@ -353,8 +361,8 @@ def with_lidar(world: str | os.PathLike, out_dir: str | os.PathLike, **lidar: An
 
     ``lidar`` keys: ``angle_range`` (rad, centred on the heading), ``number`` (beams),
     ``range_max`` (m); ``None`` values are left as they are. The copy is written to
-    ``out_dir/<name>/env.yaml``, where ``<name>`` is the world's tag (the directory of an
-    ``env.yaml``, else the file stem), so reports keep the world's name. Everything else in the
+    ``out_dir/<name>/env.yaml``, where ``<name>`` is :func:`world_tag`, so reports keep the
+    world's name. Everything else in the
     world is unchanged. Used for sensing ablations, e.g. a 360-degree lidar
     (``angle_range=2 pi``).
 
@@ -379,8 +387,7 @@ def with_lidar(world: str | os.PathLike, out_dir: str | os.PathLike, **lidar: An
         raise ValueError(f"with_lidar: {src}: the first robot has no lidar2d sensor")
     for k, v in changes.items():
         sensors[0][k] = int(v) if k == "number" else float(v)
-    tag = src.parent.name if src.stem == "env" else src.stem
-    dst = Path(out_dir) / tag / "env.yaml"
+    dst = Path(out_dir) / world_tag(src) / "env.yaml"
     dst.parent.mkdir(parents=True, exist_ok=True)
     dst.write_text(yaml.safe_dump(data, sort_keys=False))
     return dst
