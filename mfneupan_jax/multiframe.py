@@ -364,7 +364,9 @@ class MfNeuPAN:
     def from_dict(cls, planner_cfg: Mapping[str, Any], robot_cfg: Mapping[str, Any] | None = None,
                   checkpoint=None) -> "MfNeuPAN":
         """From a resolved ``planner=mfneupan`` group: the planner keys plus ``perception``,
-        ``prediction``, ``multiframe`` mappings and an optional ``seed`` (strict keys)."""
+        ``prediction``, ``multiframe`` mappings and an optional ``seed`` (strict keys). The
+        planner's ``guard_unseen_fov_half_angle``, ``guard_unseen_fov_range`` and
+        ``guard_unseen_sensor`` default to the perception config's view and mount."""
         from mfneupan_jax.planner import Planner  # noqa: PLC0415
 
         d = dict(planner_cfg)
@@ -378,6 +380,10 @@ class MfNeuPAN:
         pred = from_dict(PredictionConfig, pred_d)
         mf_d = dict(d.pop("multiframe", None) or {})
         seed = int(d.pop("seed", 0))
+        # the guard's unseen margin uses the sensor's view as perception knows it
+        d.setdefault("guard_unseen_fov_half_angle", per.fov_half_angle)
+        d.setdefault("guard_unseen_fov_range", per.fov_range)
+        d.setdefault("guard_unseen_sensor", (*per.sensor_offset[:2], per.sensor_yaw))
         planner = Planner.from_dict(d, robot_cfg, checkpoint=checkpoint)
         mf_d.setdefault("horizon", planner.cfg.receding)
         mf_d.setdefault("max_points", min(100, planner.cfg.dune_max_num))

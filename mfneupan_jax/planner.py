@@ -68,7 +68,12 @@ robot in front of movers and deadlocks in static worlds):
   clearance below ``collision_threshold``), it is replaced by the best constant control of the
   grid ``{-max_reverse_speed} + guard_speeds`` x ``guard_turns`` turn rates in ``[-w_clip,
   w_clip]``: among those scoring at least ``guard_threshold`` the one ending nearest the reference
-  at step ``K``, otherwise the highest score. Guard speeds may reverse faster than
+  at step ``K``, otherwise the highest score. With ``guard_unseen_speed = v_u > 0`` the safe
+  candidates are first ranked by their *unseen margin* (capped at 0; :func:`_unseen_margin`),
+  how far the robot would go into space that no view of the last ``guard_unseen_frames`` steps
+  covered, eroded by ``v_u`` per second of age: a mover the sensor never saw may be there.
+  Optionally (``guard_unseen_trigger``) a plan that reverses into such space triggers the guard.
+  Guard speeds may reverse faster than
   ``max_reverse_speed`` (only here, checked against the remembered points behind). The chosen
   constant control becomes the next warm start. The guard replaces the escape candidates above.
 * Otherwise the post-processed NRMP action. Reversing is limited to ``max_reverse_speed`` (the NRMP
@@ -189,6 +194,16 @@ class PlannerConfig:
       guard_turns: number of turn rates, evenly spaced in ``[-w_clip, w_clip]``.
       guard_slack: allowance (m/s) added to the clearance per second of look-ahead (later steps
         are replanned before they happen).
+      guard_unseen_speed: ``v_u`` (m/s), the speed bound of movers the sensor has not seen; ``> 0``
+        (with the guard on) makes the guard rank its candidates by the *unseen margin* as well
+        ("Stop / escape policy": space outside the field of view of the last
+        ``guard_unseen_frames`` frames may hold a mover). 0 disables it.
+      guard_unseen_frames: past sensor poses remembered for the unseen margin.
+      guard_unseen_fov_half_angle, guard_unseen_fov_range: the sensor's field of view (rad, m).
+      guard_unseen_sensor: ``(x, y, yaw)`` sensor mount in the robot frame. (``MfNeuPAN`` sets
+        these three from its perception config.)
+      guard_unseen_trigger: also trigger the guard when the executed plan reverses (``v < 0`` at
+        some step) into space with a negative unseen margin.
       heading_sensitivity: also pass NRMP ``lam_th = d(estimate)/d(th)`` (when its problem has
         that field), so the obstacle rows see that turning moves the robot's edges; without it an
         obstacle within the span of the flat front is a local minimum (see module docstring).
@@ -243,6 +258,12 @@ class PlannerConfig:
     guard_speeds: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0)
     guard_turns: int = 5
     guard_slack: float = 0.1
+    guard_unseen_speed: float = 0.0
+    guard_unseen_frames: int = 20
+    guard_unseen_fov_half_angle: float = math.pi / 2
+    guard_unseen_fov_range: float = 10.0
+    guard_unseen_sensor: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    guard_unseen_trigger: bool = False
 
     def __post_init__(self):
         if self.receding < 1 or self.step_time <= 0:
@@ -283,6 +304,12 @@ class PlannerConfig:
             not -self.max_speed[0] <= v <= self.speed_limit for v in self.guard_speeds
         ):
             raise ValueError("guard_speeds must lie in [-max_speed[0], speed limit]")
+        if self.guard_unseen_speed < 0 or self.guard_unseen_frames < 1:
+            raise ValueError("guard_unseen_speed must be >= 0 and guard_unseen_frames >= 1")
+        if self.guard_unseen_fov_half_angle <= 0 or self.guard_unseen_fov_range <= 0:
+            raise ValueError("guard_unseen_fov_half_angle and guard_unseen_fov_range must be > 0")
+        if len(self.guard_unseen_sensor) != 3:
+            raise ValueError("guard_unseen_sensor must be (x, y, yaw)")
         self.nrmp_config  # validates the solver options
 
     @property
@@ -335,6 +362,8 @@ class PlannerState(NamedTuple):
         ``stall_speed``, -1 otherwise (see the stall policy in the module docstring).
       offset: ``()`` lateral offset (m, left positive) of the reference (detour).
       offset_hold: ``()`` progress (arc length) before which the offset is not dropped.
+      seen_poses: ``(S, 3)`` sensor poses of the last ``S = guard_unseen_frames`` steps, newest
+        first (row ``k`` is ``k`` steps old); ``seen_valid: (S,)`` marks the filled rows.
     """
 
     path: path_lib.RefPath
@@ -347,6 +376,8 @@ class PlannerState(NamedTuple):
     stall: jax.Array
     offset: jax.Array
     offset_hold: jax.Array
+    seen_poses: jax.Array
+    seen_valid: jax.Array
 
 
 class PlannerStats(NamedTuple):
@@ -453,6 +484,8 @@ def init_state(cfg: PlannerConfig, path: path_lib.RefPath, pose, velocity=None) 
         stall=jnp.zeros((), jnp.int32),
         offset=jnp.zeros((), dtype),
         offset_hold=jnp.zeros((), dtype),
+        seen_poses=jnp.zeros((cfg.guard_unseen_frames, 3), dtype),
+        seen_valid=jnp.zeros((cfg.guard_unseen_frames,), bool),
     )
 
 
@@ -538,6 +571,73 @@ def _lookahead_clearance(cfg: PlannerConfig, dune: DuneParams, traj, world, step
     d = jnp.min(jnp.where(step_valid[None, 1:K + 1], d, jnp.inf), axis=-1)  # (C, K)
     slack = cfg.guard_slack * cfg.step_time * jnp.arange(1, K + 1, dtype=d.dtype)
     return jnp.min(d + slack[None], axis=-1)
+
+
+def _guard_choice(cfg: PlannerConfig, clear, gap, margin=None):
+    """Index of the guard's pick among candidates with look-ahead scores ``clear: (C,)``, end
+    distances ``gap: (C,)`` to the reference and optional unseen margins ``(C,)``: among those
+    with ``clear >= guard_threshold`` the smallest ``gap`` (with margins: the largest
+    ``min(margin, 0) - 1e-3 gap``); when none is safe, the largest ``clear``."""
+    safe = clear >= cfg.guard_threshold
+    if margin is None:
+        return jnp.argmax(jnp.where(safe, cfg.guard_threshold - 1e-3 * gap, clear))
+    pref = jnp.minimum(margin, 0.0) - 1e-3 * gap
+    return jnp.where(jnp.any(safe), jnp.argmax(jnp.where(safe, pref, -jnp.inf)), jnp.argmax(clear))
+
+
+def _polygon_samples(G, h):
+    """Vertices and edge midpoints ``(2E, 2)`` of the convex polygon ``G q <= h`` whose rows
+    are its edges in order (:func:`mfneupan_jax.robot.polygon_halfspaces`)."""
+    G1, h1 = jnp.roll(G, -1, axis=0), jnp.roll(h, -1)
+    det = G[:, 0] * G1[:, 1] - G[:, 1] * G1[:, 0]
+    verts = jnp.stack([h * G1[:, 1] - G[:, 1] * h1, G[:, 0] * h1 - h * G1[:, 0]], -1) / det[:, None]
+    return jnp.concatenate([verts, 0.5 * (verts + jnp.roll(verts, -1, axis=0))], axis=0)
+
+
+def _sensor_poses(cfg: PlannerConfig, poses):
+    """Sensor poses ``(..., 3)`` of robot poses ``(..., 3)`` (``guard_unseen_sensor`` mount)."""
+    ox, oy, oth = (float(v) for v in cfg.guard_unseen_sensor)
+    c, s = jnp.cos(poses[..., 2]), jnp.sin(poses[..., 2])
+    return jnp.stack([poses[..., 0] + c * ox - s * oy, poses[..., 1] + s * ox + c * oy,
+                      poses[..., 2] + oth], axis=-1)
+
+
+def _unseen_margin(cfg: PlannerConfig, dune: DuneParams, traj, seen_poses, seen_valid):
+    """Unseen margin of trajectories ``traj: (C, T+1, 3)`` over steps ``1..K`` -> ``(C,)``.
+
+    A mover the sensor has not seen moves at most ``v_u = guard_unseen_speed``. If a point ``x``
+    lay inside the field of view of the frame ``k`` steps old, at depth ``s_k(x)`` (signed
+    distance to the view's boundary: ``min(rho sin(alpha - |phi|), range - rho)`` for bearing
+    ``phi`` and range ``rho`` from that sensor pose, ``alpha`` the half angle; the edge term
+    clipped to ``rho`` and dropped for ``alpha >= pi``), no unseen mover can be at ``x`` ``t``
+    steps ahead while ``s_k(x) - v_u (k + t) dt >= 0``. The margin of a pose is
+    ``min_x max_k (s_k(x) - v_u (k + t) dt)`` over the robot polygon's vertices and edge
+    midpoints ``x``; a trajectory's is its minimum over the steps. Movers hidden behind other
+    obstacles inside the view are not modelled (only the field of view).
+    """
+    K = cfg.guard_horizon
+    dt = cfg.step_time
+    dtype = traj.dtype
+    samp = _polygon_samples(dune.G.astype(dtype), dune.h.astype(dtype))  # (P, 2)
+    R = rotation(traj[:, 1:K + 1, 2])  # (C, K, 2, 2)
+    X = traj[:, 1:K + 1, None, :2] + jnp.einsum("ckij,pj->ckpi", R, samp)  # (C, K, P, 2)
+    rel = X[..., None, :] - seen_poses[None, None, None, :, :2]  # (C, K, P, S, 2)
+    c = jnp.cos(seen_poses[:, 2])[None, None, None]
+    s = jnp.sin(seen_poses[:, 2])[None, None, None]
+    fwd = rel[..., 0] * c + rel[..., 1] * s
+    lat = -rel[..., 0] * s + rel[..., 1] * c
+    rho = jnp.sqrt(fwd * fwd + lat * lat)
+    depth = cfg.guard_unseen_fov_range - rho
+    alpha = float(cfg.guard_unseen_fov_half_angle)
+    if alpha < math.pi:
+        phi = jnp.arctan2(lat, fwd)
+        edge = rho * jnp.sin(jnp.clip(alpha - jnp.abs(phi), -math.pi / 2, math.pi / 2))
+        depth = jnp.minimum(depth, edge)
+    S = seen_poses.shape[0]
+    age = dt * (jnp.arange(S, dtype=dtype)[None, :] + jnp.arange(1, K + 1, dtype=dtype)[:, None])
+    m = depth - cfg.guard_unseen_speed * age[None, :, None, :]  # (C, K, P, S)
+    m = jnp.where(seen_valid[None, None, None], m, jnp.asarray(-1e3, dtype))
+    return jnp.min(jnp.max(m, axis=-1), axis=(1, 2))
 
 
 def _shift_reference(s_ref, offset):
@@ -635,6 +735,9 @@ def step(
     pose = jnp.asarray(pose, dtype)
     points = jnp.asarray(points, dtype)
     N = points.shape[0]
+    # the sensor's pose this step joins the memory of viewpoints (guard_unseen_*)
+    seen_poses = jnp.concatenate([_sensor_poses(cfg, pose)[None], state.seen_poses[:-1]], axis=0)
+    seen_valid = jnp.concatenate([jnp.ones((1,), bool), state.seen_valid[:-1]], axis=0)
     valid = jnp.asarray(mask, bool) & jnp.all(jnp.isfinite(points), axis=-1)
     vel = jnp.zeros((N, 2), dtype) if velocities is None else jnp.asarray(velocities, dtype)
     pw = jnp.ones((N,), dtype) if point_weights is None else jnp.asarray(point_weights, dtype)
@@ -807,6 +910,10 @@ def step(
         s_plan = rollout(pose, u_plan, dt)
         plan_clear = _lookahead_clearance(cfg, dune, s_plan[None], world, step_valid)[0]
         danger = (min_distance < thr) | (plan_clear < cfg.guard_threshold)
+        unseen = cfg.guard_unseen_speed > 0
+        if unseen and cfg.guard_unseen_trigger:
+            plan_unseen = _unseen_margin(cfg, dune, s_plan[None], seen_poses, seen_valid)[0]
+            danger = danger | ((plan_unseen < 0) & jnp.any(u_plan[:cfg.guard_horizon, 0] < 0))
 
         def guard(args):
             u_plan, s_plan, plan_clear = args
@@ -817,12 +924,13 @@ def step(
             traj = jnp.concatenate([s_plan[None], s_c], axis=0)
             clear = jnp.concatenate(
                 [plan_clear[None], _lookahead_clearance(cfg, dune, s_c, world, step_valid)])
-            # Among plans that keep guard_threshold: the one ending nearest the reference;
+            # Among plans that keep guard_threshold: the one ending nearest the reference
+            # (with guard_unseen_speed: first the one going least into unseen space);
             # otherwise the largest clearance.
             gap = jnp.linalg.norm(traj[:, Kg, :2] - ref.s_ref[Kg, :2][None], axis=-1)
-            safe = clear >= cfg.guard_threshold
-            score = jnp.where(safe, cfg.guard_threshold - 1e-3 * gap, clear)
-            choice = jnp.argmax(score)
+            margin = (_unseen_margin(cfg, dune, traj, seen_poses, seen_valid) if unseen
+                      else None)
+            choice = _guard_choice(cfg, clear, gap, margin)
             chosen = u_all[choice]
             stop = (choice > 0) & jnp.all(chosen[0] == 0.0)
             return chosen[0], choice > 0, stop, chosen, traj[choice]
@@ -874,6 +982,8 @@ def step(
         stall=stall,
         offset=offset,
         offset_hold=offset_hold,
+        seen_poses=seen_poses,
+        seen_valid=seen_valid,
     )
     stats = PlannerStats(
         nrmp=sol.stats,

@@ -255,3 +255,26 @@ def test_oracle_controller_feeds_true_velocities_and_registry():
     assert np.all(r_est.extra["point_velocities"] == 0.0)  # one frame: nothing estimated yet
     with pytest.raises(ValueError, match="true_velocities"):
         ctrl.mf.step(np.zeros(3), pts, true_velocities=vel[:-1])
+
+
+def test_unseen_guard_takes_the_perception_view():
+    """``planner=mfneupan``'s guard_unseen_* view comes from its perception config unless set."""
+    pytest.importorskip("flax")
+    import pathlib
+
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    configs = pathlib.Path(__file__).resolve().parents[1] / "configs"
+    over = ["planner=mfneupan", "planner.guard_unseen_speed=1.0",
+            "planner.perception.fov_half_angle=3.0", "planner.perception.fov_range=7.0",
+            "planner.perception.sensor_offset=[0.2,0.1,0.5]", "planner.perception.sensor_yaw=0.3"]
+    with initialize_config_dir(config_dir=str(configs), version_base=None):
+        c = OmegaConf.to_container(compose("run_irsim", over), resolve=True)
+    mf = MF.MfNeuPAN.from_dict(c["planner"], c["robot"])
+    pc = mf.planner.cfg
+    assert pc.guard_unseen_speed == 1.0
+    assert pc.guard_unseen_fov_half_angle == 3.0 and pc.guard_unseen_fov_range == 7.0
+    assert tuple(pc.guard_unseen_sensor) == (0.2, 0.1, 0.3)
+    mine = MF.MfNeuPAN.from_dict(dict(c["planner"], guard_unseen_fov_range=4.0), c["robot"])
+    assert mine.planner.cfg.guard_unseen_fov_range == 4.0

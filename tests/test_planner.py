@@ -424,3 +424,120 @@ def test_guard_outruns_a_head_on_mover(dune):
     mover, walls, guarded = _corridor_run(dune, guard, 0.6)
     assert guarded > 0
     assert mover > 0.1 and walls > 0.1
+
+
+# ------------------------------------------------------------------------ guard: unseen margin
+
+
+def _sector_depth(x, pose, alpha, rng):
+    """Brute force: distance from ``x`` to the boundary of the sensor's view at ``pose`` (densely
+    sampled range arc and edge rays), signed positive inside, for points inside only."""
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    rel = np.array([c * (x[0] - pose[0]) + s * (x[1] - pose[1]),
+                    -s * (x[0] - pose[0]) + c * (x[1] - pose[1])])
+    ang = np.linspace(-min(alpha, math.pi), min(alpha, math.pi), 4001)
+    bnd = [rng * np.stack([np.cos(ang), np.sin(ang)], 1)]
+    if alpha < math.pi:
+        r = np.linspace(0.0, rng, 4001)[:, None]
+        bnd += [r * np.array([[math.cos(a), math.sin(a)]]) for a in (alpha, -alpha)]
+    return float(np.min(np.linalg.norm(np.concatenate(bnd) - rel, axis=1)))
+
+
+@pytest.mark.parametrize("alpha", [math.pi / 2, 2.0, math.pi])
+def test_unseen_margin_matches_brute_force(dune, alpha):
+    """Where the robot stays inside some remembered view, the unseen margin equals
+    ``min_x max_k (depth_k(x) - v_u (k + t) dt)`` with the depth measured by brute force."""
+    cfg = pl.PlannerConfig(guard_horizon=4, guard_unseen_speed=0.7, guard_unseen_frames=3,
+                           guard_unseen_fov_half_angle=alpha, guard_unseen_fov_range=6.0)
+    dt, K = cfg.step_time, cfg.guard_horizon
+    rng = np.random.default_rng(0)
+    samples = np.asarray(pl._polygon_samples(dune.G, dune.h))
+    checked = 0
+    for _ in range(30):
+        u = np.stack([rng.uniform(0.0, 2.0, cfg.receding), rng.uniform(-1, 1, cfg.receding)], -1)
+        start = np.array([0.0, 0.0, rng.uniform(-0.3, 0.3)])
+        traj = np.asarray(pl.rollout(jnp.asarray(start), jnp.asarray(u), dt))
+        seen = np.stack([[-rng.uniform(0, 3), rng.uniform(-1, 1), rng.uniform(-0.5, 0.5)]
+                         for _ in range(3)])
+        valid = np.array([True, rng.random() > 0.3, True])
+        got = float(pl._unseen_margin(cfg, dune, jnp.asarray(traj[None], jnp.float32),
+                                      jnp.asarray(seen, jnp.float32), jnp.asarray(valid))[0])
+        best = []
+        for t in range(1, K + 1):
+            c, s = math.cos(traj[t, 2]), math.sin(traj[t, 2])
+            for q in samples:
+                x = traj[t, :2] + np.array([c * q[0] - s * q[1], s * q[0] + c * q[1]])
+                per = []
+                for k in np.flatnonzero(valid):
+                    rel = x - seen[k, :2]
+                    phi = math.atan2(rel[1], rel[0]) - seen[k, 2]
+                    phi = (phi + math.pi) % (2 * math.pi) - math.pi
+                    if np.linalg.norm(rel) <= 6.0 and abs(phi) <= alpha:
+                        per.append(_sector_depth(x, seen[k], alpha, 6.0) - 0.7 * (k + t) * dt)
+                best.append(max(per) if per else None)
+        if all(b is not None for b in best):  # inside some view everywhere: exact
+            assert got == pytest.approx(min(best), abs=2e-3)
+            checked += 1
+        else:  # some sample point outside every view: a negative margin
+            assert got < 0
+    assert checked >= 5
+
+
+def test_unseen_margin_analytic_cases(dune):
+    """A robot (1.6 m x 2 m, sensor at its centre, 180-degree view) at rest, seen only now: its
+    rear corners lie 0.8 m behind the view's edge; a view backwards one step ago covers them; a
+    full view covers everything within range; driving ahead at 4 m/s leaves the rear covered."""
+    cfg = pl.PlannerConfig(guard_horizon=10, guard_unseen_speed=1.0, guard_unseen_frames=3)
+    K, dt = cfg.guard_horizon, cfg.step_time
+    rest = jnp.zeros((1, cfg.receding + 1, 3), jnp.float32)
+    only_now = jnp.array([True, False, False])
+    seen = jnp.zeros((3, 3), jnp.float32)
+    margin = lambda c, traj, sp, sv: float(pl._unseen_margin(c, dune, traj, sp, sv)[0])
+    assert margin(cfg, rest, seen, only_now) == pytest.approx(-0.8 - 1.0 * K * dt, abs=1e-4)
+    back = seen.at[1, 2].set(math.pi)
+    # the side midpoints sit on both views' edges: depth 0, oldest-first erosion at t = K
+    assert margin(cfg, rest, back, jnp.array([True, True, False])) == pytest.approx(
+        -1.0 * K * dt, abs=1e-4)
+    full = pl.PlannerConfig(guard_horizon=10, guard_unseen_speed=1.0, guard_unseen_frames=3,
+                            guard_unseen_fov_half_angle=math.pi)
+    corner = math.hypot(0.8, 1.0)
+    assert margin(full, rest, seen, only_now) == pytest.approx(10.0 - corner - K * dt, abs=1e-4)
+    u = jnp.tile(jnp.array([[4.0, 0.0]]), (cfg.receding, 1))
+    drive = pl.rollout(jnp.zeros(3), u, dt)[None].astype(jnp.float32)
+    past = jnp.array([[-0.8, 0.0, 0.0], [-1.2, 0.0, 0.0], [-1.6, 0.0, 0.0]], jnp.float32)
+    # the worst point is a rear corner at t = 1: 0.4 - 0.8 + 1.6 ahead of the oldest view
+    assert margin(cfg, drive, past, jnp.ones(3, bool)) == pytest.approx(
+        0.4 - 0.8 + 1.6 - 1.0 * (2 + 1) * dt, abs=1e-4)
+
+
+def test_guard_choice_prefers_seen_space():
+    """Among safe candidates the unseen margin (capped at 0) comes first, then the end distance
+    to the reference; with no safe candidate the clearance alone decides; without margins the
+    original rule."""
+    cfg = pl.PlannerConfig(guard_horizon=10, guard_unseen_speed=1.0)
+    clear = jnp.array([0.5, 0.5, 0.5, 0.1])
+    gap = jnp.array([1.0, 3.0, 2.0, 0.0])
+    choose = lambda *a: int(pl._guard_choice(cfg, *a))
+    assert choose(clear, gap) == 0
+    assert choose(clear, gap, jnp.array([-1.0, 0.2, -0.5, 5.0])) == 1
+    assert choose(clear, gap, jnp.array([0.3, 0.2, 0.1, 5.0])) == 0  # all covered: nearest
+    assert choose(jnp.array([0.1, 0.15, 0.05, 0.0]), gap, jnp.array([5.0, -3.0, 5.0, 5.0])) == 1
+
+
+def test_planner_remembers_sensor_poses(dune):
+    """``seen_poses`` is a ring of the sensor's poses, newest first; the mount offset applies."""
+    cfg = pl.PlannerConfig(guard_horizon=10, guard_unseen_speed=1.0, guard_unseen_frames=3,
+                           guard_unseen_sensor=(0.5, 0.0, 0.1))
+    planner = pl.Planner(cfg=cfg, dune=dune)
+    planner.set_path([[10.0, 0.0, 0.0]], pose=[0.0, 0.0, 0.0])
+    poses = [np.array([0.0, 0.0, 0.0]), np.array([0.2, 0.0, math.pi / 2])]
+    for p in poses:
+        out = planner.step(p, np.array([[5.0, 5.0]]))
+    st = out.state
+    np.testing.assert_array_equal(np.asarray(st.seen_valid), [True, True, False])
+    np.testing.assert_allclose(np.asarray(st.seen_poses[:2]),
+                               [[0.2, 0.5, math.pi / 2 + 0.1], [0.5, 0.0, 0.1]], atol=1e-5)
+    with pytest.raises(ValueError, match="guard_unseen"):
+        pl.PlannerConfig(guard_unseen_speed=-1.0)
+    with pytest.raises(ValueError, match="guard_unseen"):
+        pl.PlannerConfig(guard_unseen_fov_range=0.0)

@@ -69,6 +69,10 @@
 #   ref_speed 5:                                                     54/6/0  (p 0.45; dyna_obs 0-29
 #     24/5/1 vs 27/2/1, paths +6 % vs neupan: not kept)
 #   dyna_obs seeds 0-29, planner=mfneupan_gtvel:                     23/6/1
+# Occlusion-aware guard (planner.guard_unseen_*, README; seeds 0-9 in brackets):
+#   guard_unseen_speed 1.41:                                         48/11/1 (10/0/0; p 0.51)
+#   guard_unseen_speed 1.41, guard_unseen_trigger true:              51/8/1  (10/0/0; p 1.0)
+#     dyna_obs seeds 0-29: 21/0/9 (p 0.031 vs 27/2/1), paths +17 %: not kept
 defaults:
   - neupan
   - /perception@perception: default

@@ -50,6 +50,14 @@ guard_threshold: 0.2
 guard_speeds: [0.0, 0.5, 1.0, 2.0]
 guard_turns: 5
 guard_slack: 0.1
+# Unseen margin (planner.py "Stop / escape policy"): with guard_unseen_speed > 0 (m/s, the speed
+# bound of movers not yet seen) the guard prefers safe escapes that stay in space the sensor
+# viewed during the last guard_unseen_frames steps. 0 = off. The view is the planner's
+# guard_unseen_fov_half_angle / _fov_range / _sensor (defaults: a 180-degree, 10 m lidar at the
+# robot's centre); planner=mfneupan takes them from its perception config.
+guard_unseen_speed: 0.0
+guard_unseen_frames: 20
+guard_unseen_trigger: false
 weights:
   q_s: 0.4
   p_u: 0.4
