@@ -71,6 +71,7 @@
 #   dyna_obs seeds 0-29, planner=mfneupan_gtvel:                     23/6/1
 # Occlusion-aware guard (planner.guard_unseen_*, README; seeds 0-9 in brackets):
 #   guard_unseen_speed 1.41:                                         48/11/1 (10/0/0; p 0.51)
+#     dyna_obs seeds 0-29: 27/3/0 (p 1.0 vs 27/2/1), paths -0.9 % vs the default
 #   guard_unseen_speed 1.41, guard_unseen_trigger true:              51/8/1  (10/0/0; p 1.0)
 #     dyna_obs seeds 0-29: 21/0/9 (p 0.031 vs 27/2/1), paths +17 %: not kept
 defaults:
