@@ -306,6 +306,8 @@ class PlannerConfig:
             raise ValueError("guard_speeds must lie in [-max_speed[0], speed limit]")
         if self.guard_unseen_speed < 0 or self.guard_unseen_frames < 1:
             raise ValueError("guard_unseen_speed must be >= 0 and guard_unseen_frames >= 1")
+        if self.guard_unseen_speed > 0 and not self.guard_horizon:
+            raise ValueError("guard_unseen_speed > 0 acts through the guard: set guard_horizon > 0")
         if self.guard_unseen_fov_half_angle <= 0 or self.guard_unseen_fov_range <= 0:
             raise ValueError("guard_unseen_fov_half_angle and guard_unseen_fov_range must be > 0")
         if len(self.guard_unseen_sensor) != 3:

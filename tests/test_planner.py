@@ -539,5 +539,7 @@ def test_planner_remembers_sensor_poses(dune):
                                [[0.2, 0.5, math.pi / 2 + 0.1], [0.5, 0.0, 0.1]], atol=1e-5)
     with pytest.raises(ValueError, match="guard_unseen"):
         pl.PlannerConfig(guard_unseen_speed=-1.0)
+    with pytest.raises(ValueError, match="guard_horizon"):
+        pl.PlannerConfig(guard_unseen_speed=1.0)  # the guard is off
     with pytest.raises(ValueError, match="guard_unseen"):
         pl.PlannerConfig(guard_unseen_fov_range=0.0)

@@ -71,7 +71,8 @@
 #   dyna_obs seeds 0-29, planner=mfneupan_gtvel:                     23/6/1
 # Occlusion-aware guard (planner.guard_unseen_*, README; seeds 0-9 in brackets):
 #   guard_unseen_speed 1.41:                                         48/11/1 (10/0/0; p 0.51)
-#     dyna_obs seeds 0-29: 27/3/0 (p 1.0 vs 27/2/1), paths -0.9 % vs the default
+#     dyna_obs seeds 0-29: 27/3/0 (p 1.0 vs 27/2/1), paths -0.9 % vs the default; corridor
+#     0/0/1 (timeout; default 1/0/0), non_obs 8/0/2, convex_obs and pf_obs 1/0/0
 #   guard_unseen_speed 1.41, guard_unseen_trigger true:              51/8/1  (10/0/0; p 1.0)
 #     dyna_obs seeds 0-29: 21/0/9 (p 0.031 vs 27/2/1), paths +17 %: not kept
 defaults:
