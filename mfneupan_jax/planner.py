@@ -365,7 +365,8 @@ class PlannerState(NamedTuple):
       offset: ``()`` lateral offset (m, left positive) of the reference (detour).
       offset_hold: ``()`` progress (arc length) before which the offset is not dropped.
       seen_poses: ``(S, 3)`` sensor poses of the last ``S = guard_unseen_frames`` steps, newest
-        first (row ``k`` is ``k`` steps old); ``seen_valid: (S,)`` marks the filled rows.
+        first (row ``k`` is ``k`` steps old), kept while ``guard_unseen_speed > 0``;
+        ``seen_valid: (S,)`` marks the filled rows.
     """
 
     path: path_lib.RefPath
@@ -596,14 +597,6 @@ def _polygon_samples(G, h):
     return jnp.concatenate([verts, 0.5 * (verts + jnp.roll(verts, -1, axis=0))], axis=0)
 
 
-def _sensor_poses(cfg: PlannerConfig, poses):
-    """Sensor poses ``(..., 3)`` of robot poses ``(..., 3)`` (``guard_unseen_sensor`` mount)."""
-    ox, oy, oth = (float(v) for v in cfg.guard_unseen_sensor)
-    c, s = jnp.cos(poses[..., 2]), jnp.sin(poses[..., 2])
-    return jnp.stack([poses[..., 0] + c * ox - s * oy, poses[..., 1] + s * ox + c * oy,
-                      poses[..., 2] + oth], axis=-1)
-
-
 def _unseen_margin(cfg: PlannerConfig, dune: DuneParams, traj, seen_poses, seen_valid):
     """Unseen margin of trajectories ``traj: (C, T+1, 3)`` over steps ``1..K`` -> ``(C,)``.
 
@@ -737,9 +730,13 @@ def step(
     pose = jnp.asarray(pose, dtype)
     points = jnp.asarray(points, dtype)
     N = points.shape[0]
-    # the sensor's pose this step joins the memory of viewpoints (guard_unseen_*)
-    seen_poses = jnp.concatenate([_sensor_poses(cfg, pose)[None], state.seen_poses[:-1]], axis=0)
-    seen_valid = jnp.concatenate([jnp.ones((1,), bool), state.seen_valid[:-1]], axis=0)
+    seen_poses, seen_valid = state.seen_poses, state.seen_valid
+    if cfg.guard_unseen_speed > 0:  # the sensor's pose joins the memory of viewpoints
+        ox, oy, oth = cfg.guard_unseen_sensor
+        sensor = jnp.concatenate([pose[:2] + rotation(pose[2]) @ jnp.asarray([ox, oy], dtype),
+                                  pose[2:] + oth])
+        seen_poses = jnp.concatenate([sensor[None], seen_poses[:-1]], axis=0)
+        seen_valid = jnp.concatenate([jnp.ones((1,), bool), seen_valid[:-1]], axis=0)
     valid = jnp.asarray(mask, bool) & jnp.all(jnp.isfinite(points), axis=-1)
     vel = jnp.zeros((N, 2), dtype) if velocities is None else jnp.asarray(velocities, dtype)
     pw = jnp.ones((N,), dtype) if point_weights is None else jnp.asarray(point_weights, dtype)
