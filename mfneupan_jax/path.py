@@ -27,9 +27,11 @@ in order) and keeps ``sigma = max(previous, projection)``. The ``T+1`` reference
 
 which ramp to 0 at the route end. In the *final approach* (remaining arc ``L - sigma <=
 approach_radius``) the reference headings are replaced by the bearing from the robot to the end
-point (or that bearing + pi, whichever is closer to the robot heading): the route end then stays
-reachable for a differential drive with a lateral offset, instead of a local minimum that parks
-the robot next to the goal. Reference headings are shifted by a multiple of ``2 pi`` so that
+point (or that bearing + pi, whichever is closer to the robot heading), and with bearing + pi (the
+end behind the robot) the reference speeds change sign: the route end then stays reachable for a
+differential drive with a lateral offset or one that overshot it, instead of a local minimum that
+parks the robot next to the goal (a forward speed reference with the end behind held the robot
+0.9 m short of it). Reference headings are shifted by a multiple of ``2 pi`` so that
 ``s_ref_0`` lies within ``pi`` of the robot heading.
 
 Arrival (:func:`arrived`): the robot is within ``threshold`` of the end point and its progress is
@@ -397,8 +399,11 @@ def reference(
     bearing = jnp.arctan2(delta[1], delta[0])
     fwd = pose[2] + jnp.remainder(bearing - pose[2] + jnp.pi, 2 * jnp.pi) - jnp.pi
     back = pose[2] + jnp.remainder(bearing + jnp.pi - pose[2] + jnp.pi, 2 * jnp.pi) - jnp.pi
-    approach_heading = jnp.where(jnp.abs(fwd - pose[2]) <= jnp.abs(back - pose[2]), fwd, back)
+    ahead = jnp.abs(fwd - pose[2]) <= jnp.abs(back - pose[2])
+    approach_heading = jnp.where(ahead, fwd, back)
     final = (remaining <= approach_radius) & (dist_to_end > 1e-3)
+    # With the end behind the robot the approach is in reverse: the speed reference too.
+    v_ref = jnp.where(final & ~ahead, -v_ref, v_ref)
     th = s_ref[:, 2]
     th = th + 2 * jnp.pi * jnp.round((pose[2] - th[0]) / (2 * jnp.pi))
     th = jnp.where(final, jnp.broadcast_to(approach_heading, th.shape), th)

@@ -154,6 +154,16 @@ def test_reference_heading_unwrapped_to_pose_and_final_approach():
     # Goal behind the robot: the bearing + pi (reverse) is closer to the heading.
     ref = _ref(path, [10.5, 0.0, 0.0], progress=9.9)
     np.testing.assert_allclose(np.asarray(ref.s_ref)[:, 2], 0.0, atol=1e-4)
+    # Speeds: forward when the end is ahead, reversed when it is behind (same ramp).
+    ramp = np.minimum(4.0, np.sqrt(4.0 * np.maximum(0.3 - 0.4 * np.arange(10), 0.0)))
+    ahead = _ref(path, [9.7, 0.0, 0.0], progress=9.5)
+    behind = _ref(path, [9.7, 0.0, math.pi], progress=9.5)
+    np.testing.assert_allclose(np.asarray(ahead.v_ref), ramp, atol=1e-3)
+    np.testing.assert_allclose(np.asarray(behind.v_ref), -ramp, atol=1e-3)
+    np.testing.assert_allclose(np.asarray(behind.s_ref)[:, 2], math.pi, atol=1e-4)
+    # Outside the final approach the speeds stay forward whatever the heading.
+    far = _ref(path, [5.0, 0.0, math.pi], progress=4.8)
+    assert np.all(np.asarray(far.v_ref) > 0)
 
 
 def test_progress_window_follows_a_loop_and_a_crossing():

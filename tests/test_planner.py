@@ -100,6 +100,19 @@ def test_lateral_offset_final_approach_converges(dune):
     assert np.hypot(pose[0] - 5.0, pose[1]) <= CFG.arrive_threshold
 
 
+def test_final_approach_in_reverse_reaches_an_end_behind(dune):
+    """The route end 0.6 m behind the robot: it backs onto it. With a forward speed reference
+    (before the fix in path.reference) it crept away from the end and parked."""
+    planner = pl.Planner(dune=dune)
+    planner.set_path([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0]])
+    planner.reset([1.4, 0.1, math.pi])
+    pose, out, actions, _ = _closed_loop(planner, [1.4, 0.1, math.pi], None, steps=100)
+    assert bool(out.arrived), pose
+    assert np.hypot(pose[0] - 2.0, pose[1]) <= CFG.arrive_threshold
+    assert np.min(actions[:, 0]) >= -CFG.max_reverse_speed - 1e-5
+    assert np.mean(actions[:, 0] < 0) > 0.5  # it reversed, rather than turning round
+
+
 def test_obstacle_on_route_is_avoided(dune):
     # A round obstacle (radius 1 m) inside the corridor the 2 m wide robot sweeps along the route,
     # centred 1.2 m off the line. Known limitation (the reference's failure 4): an obstacle that
