@@ -75,6 +75,18 @@
 #     0/0/1 (timeout; default 1/0/0), non_obs 8/0/2, convex_obs and pf_obs 1/0/0
 #   guard_unseen_speed 1.41, guard_unseen_trigger true:              51/8/1  (10/0/0; p 1.0)
 #     dyna_obs seeds 0-29: 21/0/9 (p 0.031 vs 27/2/1), paths +17 %: not kept
+# Final-approach fix (0ba814a, path.reference: a negative speed reference when the route end
+# lies behind the robot). dyna_obs seeds 0-99: mfneupan 84/7/9 -> 91/6/3 (p 0.016, no episode
+# lost), neupan 84/11/5 -> 86/12/2; dyna_non_obs: the default's 200 episodes unchanged.
+#   guard_unseen_speed 1.41 at 0ba814a, dyna_obs seeds 0-9: 10/0/0, paths +0.2 % vs neupan
+# 200 seeds (dyna_non_obs 0-199, README "On more seeds"; p vs the default):
+#   default:                      164/36/0          planner=neupan:           126/74/0 (p < 0.001)
+#   guard_horizon 0 (no guard):   149/51/0 (p 0.028) guard_horizon 7:         168/32/0 (p 0.60)
+#   measurement_noise 0.1:        171/29/0 (p 0.35)  guard_unseen_speed 1.41: 158/40/2 (p 0.36)
+#   paths vs neupan on the episodes both finish: +5.6 % (110 episodes, +3.2 % .. +8.1 %);
+#   dyna_obs seeds 0-99 +2.0 % (78 episodes, +0.5 % .. +3.5 %)
+# Patch not kept: the guard keeps its escape 2 / 3 / 5 / 10 more steps while it stays safe,
+#   dyna_non_obs seeds 0-59: 50/10, 46/14, 51/9, 47/13 (default 51/9)
 defaults:
   - neupan
   - /perception@perception: default
