@@ -85,6 +85,10 @@
 #   measurement_noise 0.1:        171/29/0 (p 0.35)  guard_unseen_speed 1.41: 158/40/2 (p 0.36)
 #   paths vs neupan on the episodes both finish: +5.6 % (110 episodes, +3.2 % .. +8.1 %);
 #   dyna_obs seeds 0-99 +2.0 % (78 episodes, +0.5 % .. +3.5 %)
+#   where the path length comes from (dyna_non_obs 0-199; paths vs the default / vs neupan):
+#     use_history false:        153/47/0 (p 0.16)  -4.0 % / +0.7 %
+#     perception.history_len 5: 156/44/0 (p 0.27)  -1.4 % / +3.9 %
+#     planner_velocities false: 159/41/0 (p 0.53)  -2.5 % / +2.6 %
 # Patch not kept: the guard keeps its escape 2 / 3 / 5 / 10 more steps while it stays safe,
 #   dyna_non_obs seeds 0-59: 50/10, 46/14, 51/9, 47/13 (default 51/9)
 defaults:
