@@ -21,7 +21,8 @@ One control step (:func:`step`)
    arithmetic. If more than ``N_d`` points are valid, every ``ceil(n / N_d)``-th valid point (in
    input order, i.e. lidar angle order) is kept: uniform downsampling to at most ``N_d``.
 2. *Reference* (:mod:`mfneupan_jax.path`): progress along the route, ``s_ref``, ``v_ref`` (which
-   ramps to 0 at the route end, negative when the end lies behind), shifted sideways where the route ahead is blocked (*Detour*).
+   ramps to 0 at the route end, negative when the end lies behind), shifted sideways where the
+   route ahead is blocked (*Detour*).
 3. *Warm start*: the previous NRMP controls shifted by one step (last one repeated) are the
    nominal controls; the nominal states are their rollout through the nonlinear unicycle from the
    current pose. The ADMM state is shifted the same way.
