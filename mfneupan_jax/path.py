@@ -362,7 +362,9 @@ def project(path: RefPath, position, progress, window: int):
     seg2 = jnp.sum(ab * ab, axis=-1)
     t = jnp.clip(jnp.sum((position[None, :] - a) * ab, axis=-1) / jnp.maximum(seg2, 1e-12), 0.0, 1.0)
     closest = a + t[:, None] * ab
-    dist = jnp.linalg.norm(position[None, :] - closest, axis=-1)
+    # selection and a reported distance only: not differentiated (the norm has none at 0, on
+    # the path)
+    dist = jnp.linalg.norm(jax.lax.stop_gradient(position[None, :] - closest), axis=-1)
     j = jnp.argmin(dist)
     s_a = idx[j].astype(progress.dtype) * path.interval
     s_b = jnp.where(idx[j] + 1 >= last, path.length, s_a + path.interval)
@@ -390,7 +392,10 @@ def reference(
     sig_k = jnp.minimum(sigma + k * (ref_speed * dt), path.length)
     s_ref = _interp(path, sig_k)
     rem_k = jnp.maximum(path.length - sig_k[:-1], 0.0)
-    v_ref = jnp.minimum(ref_speed, jnp.sqrt(2.0 * ref_decel * rem_k))
+    # sqrt(0) has no derivative: the double where keeps the value and gives the end a zero one
+    pos = rem_k > 0
+    ramp = jnp.where(pos, jnp.sqrt(2.0 * ref_decel * jnp.where(pos, rem_k, 1.0)), 0.0)
+    v_ref = jnp.minimum(ref_speed, ramp)
 
     end = path.points[path.num - 1]
     delta = end[:2] - pose[:2]

@@ -26,7 +26,8 @@ One control step (:func:`step`)
 3. *Warm start*: the previous NRMP controls shifted by one step (last one repeated) are the
    nominal controls; the nominal states are their rollout through the nonlinear unicycle from the
    current pose. The ADMM state is shifted the same way.
-4. *PAN*, at most ``iter_num`` iterations (``lax.while_loop``): move each point to ``o + t dt v`` for
+4. *PAN*, at most ``iter_num`` iterations (``lax.while_loop``; a masked fixed-length loop with
+   ``pan_early_exit=False``, for reverse-mode gradients): move each point to ``o + t dt v`` for
    ``t = 0..T``, transform to the robot frame at ``s_bar_t`` and run DUNE on the whole
    ``(T+1, N_d, 2)`` batch (with ``dune_candidate_factor = c > 0``: rank the points per step by
    the exact polygon clearance, :func:`mfneupan_jax.dune.polygon_clearance`, ``O(E)`` a point,
@@ -176,6 +177,10 @@ class PlannerConfig:
       max_input_points: ``N``, static padded input size of :class:`Planner` (more are decimated).
       iter_num: PAN iterations (static).
       iter_threshold: early stop when the nominal moves less than this (see module docstring).
+      pan_early_exit: ``True`` (default): the PAN loop is a ``lax.while_loop`` that skips the
+        iterations left after the early stop; ``False``: a fixed ``iter_num``-step loop whose
+        stopped iterations are masked out (the same result, always the full cost), which
+        reverse-mode differentiation needs (:mod:`mfneupan_jax.sim.mjx_env` tunes through it).
       arrive_threshold: arrival distance to the route end (m).
       arrive_progress_margin: arrival also needs the progress within this arc length of the end.
       path_interval: route sampling interval (m).
@@ -222,6 +227,7 @@ class PlannerConfig:
     max_input_points: int = 512
     iter_num: int = 2
     iter_threshold: float = 0.1
+    pan_early_exit: bool = True
     arrive_threshold: float = 0.1
     arrive_progress_margin: float = 1.0
     path_interval: float = 0.1
@@ -861,7 +867,8 @@ def step(
         mu, dist = features(s_cur)
         sol = nrmp_lib.solve(ncfg, weights, problem_for(s_cur, u_cur, mu, dist), warm_cur)
         s_nxt = rollout(pose, sol.u, dt)
-        change = jnp.max(jnp.linalg.norm(s_nxt - s_cur, axis=-1))
+        # a stopping test only: its norm at 0 (the shared first state) has no derivative
+        change = jnp.max(jnp.linalg.norm(lax.stop_gradient(s_nxt - s_cur), axis=-1))
         return sol, s_nxt, change, jnp.min(dist[0])
 
     def pan_iter(carry):
@@ -872,10 +879,16 @@ def step(
     # Early stop: a while loop, not a cond inside a fixed loop. Unbatched it skips the remaining
     # iterations; under vmap it runs until every element has stopped and keeps each stopped
     # element's result (a cond with a batched predicate would become a select that always runs
-    # all iter_num iterations). Not reverse-differentiable; the planner step is not
-    # differentiated (NRMP itself is).
+    # all iter_num iterations). A while loop is not reverse-differentiable: with
+    # ``pan_early_exit=False`` the same iterations run in a fixed-length loop, each one kept only
+    # while the early stop has not happened.
     def pan_cond(carry):
         return (carry[5] < cfg.iter_num) & ~carry[4]
+
+    def pan_masked(_, carry):
+        new = pan_iter(carry)
+        go = pan_cond(carry)
+        return jax.tree.map(lambda a, b: jnp.where(go, a, b), new, carry)
 
     # The carried solution starts as zeros holding the warm-start controls and ADMM state.
     shapes = jax.eval_shape(iterate, s_bar, u_bar, warm)
@@ -884,7 +897,11 @@ def step(
     )
     carry = (s_bar, sol_init, jnp.zeros((), dtype), jnp.asarray(jnp.inf, dtype),
              jnp.zeros((), bool), jnp.zeros((), jnp.int32))
-    s_opt, sol, change, min_distance, _, used = lax.while_loop(pan_cond, pan_iter, carry)
+    if cfg.pan_early_exit:
+        carry = lax.while_loop(pan_cond, pan_iter, carry)
+    else:
+        carry = lax.fori_loop(0, cfg.iter_num, pan_masked, carry)
+    s_opt, sol, change, min_distance, _, used = carry
 
     # 5. Output policy.
     u_star = sol.u[0]

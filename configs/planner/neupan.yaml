@@ -13,6 +13,7 @@ dune_candidate_factor: 0     # 0: DUNE on all dune_max_num points per step; c > 
 max_input_points: 512
 iter_num: 2
 iter_threshold: 0.1
+pan_early_exit: true       # false: fixed-length PAN loop (reverse-mode gradients; train/tune_weights.py)
 arrive_threshold: 0.1
 arrive_progress_margin: 1.0
 path_interval: 0.1
