@@ -4,9 +4,10 @@ Submodules: :mod:`~mfneupan_jax.robot` (geometry, unicycle), :mod:`~mfneupan_jax
 distance encoder), :mod:`~mfneupan_jax.nrmp` (the MPC solver), :mod:`~mfneupan_jax.path`
 (reference routes), :mod:`~mfneupan_jax.planner` (PAN and the control step),
 :mod:`~mfneupan_jax.perception`, :mod:`~mfneupan_jax.prediction` and
-:mod:`~mfneupan_jax.multiframe` (the multi-frame point set), :mod:`~mfneupan_jax.sim` (IR-SIM and
-the statistics of closed-loop results), :mod:`~mfneupan_jax.plots` (figures of results; imports
-matplotlib, so it is not imported here).
+:mod:`~mfneupan_jax.multiframe` (the multi-frame point set), :mod:`~mfneupan_jax.sim` (IR-SIM, the
+batched MJX rollouts of :mod:`~mfneupan_jax.sim.mjx_env`, the statistics of closed-loop results),
+:mod:`~mfneupan_jax.tuning` (weight tuning on those rollouts), :mod:`~mfneupan_jax.plots` (figures
+of results; imports matplotlib, so it is not imported here).
 """
 
 from mfneupan_jax.config import ConfigError, from_dict, to_dict

@@ -16,7 +16,10 @@ from matplotlib.patches import Patch, Rectangle
 
 from mfneupan_jax.sim.stats import outcome
 
-__all__ = ["OUTCOME_COLORS", "outcome", "episodes_figure", "training_figure", "comparison_figure"]
+__all__ = [
+    "OUTCOME_COLORS", "outcome", "episodes_figure", "training_figure", "comparison_figure",
+    "tuning_figure",
+]
 
 OUTCOME_COLORS = {"success": "tab:green", "collision": "tab:red", "timeout": "tab:orange"}
 
@@ -159,6 +162,32 @@ def comparison_figure(result: Mapping[str, Any], name_a: str = "a", name_b: str 
     bx.grid(True, alpha=0.3)
     if title:
         fig.suptitle(title)
+    return fig
+
+
+def tuning_figure(history: Sequence[Mapping[str, Any]], names: Sequence[str],
+                  title: str = "Weight tuning") -> Figure:
+    """Loss (with the perturbed losses' spread) and each tuned weight per iteration.
+
+    ``history`` rows are ``tune_weights`` iterations: ``iteration``, ``loss``, ``loss_min``,
+    ``loss_max`` and one entry per name in ``names`` (the weight before that iteration's update).
+    """
+    it = np.array([h["iteration"] for h in history])
+    fig = Figure(figsize=(4.2 * (1 + len(names)), 3.6), layout="constrained")
+    axes = fig.subplots(1, 1 + len(names), squeeze=False)[0]
+    ax = axes[0]
+    ax.plot(it, [h["loss"] for h in history], "o-", color="tab:blue", label="batch loss")
+    ax.fill_between(it, [h["loss_min"] for h in history], [h["loss_max"] for h in history],
+                    color="tab:blue", alpha=0.2, label="perturbed weights")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("loss")
+    ax.legend(fontsize=8)
+    for bx, name in zip(axes[1:], names):
+        bx.plot(it, [h[name] for h in history], "o-", color="tab:purple")
+        bx.set_yscale("log")
+        bx.set_xlabel("iteration")
+        bx.set_title(name)
+    fig.suptitle(title)
     return fig
 
 

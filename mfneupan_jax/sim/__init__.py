@@ -1,6 +1,7 @@
-"""Closed-loop simulation adapters (IR-SIM) and result statistics (:mod:`mfneupan_jax.sim.stats`).
+"""Closed-loop simulation: the IR-SIM adapter, batched MJX rollouts (:mod:`mfneupan_jax.sim.mjx_env`,
+imported on its own) and result statistics (:mod:`mfneupan_jax.sim.stats`).
 
-IR-SIM itself is imported only when an env is built.
+IR-SIM and MuJoCo themselves are imported only when an env is built.
 """
 
 from mfneupan_jax.sim.irsim_env import (

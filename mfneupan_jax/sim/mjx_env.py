@@ -1,0 +1,462 @@
+"""Batched, differentiable closed-loop rollouts in MJX: a diff-drive robot, a 2-D lidar, movers.
+
+What it is for: tuning the planner's weights (``rho_1``, ``eta``, ...) end to end by gradient
+(:mod:`train.tune_weights`). Every piece of a control step is a pure JAX function, so a whole
+episode is one ``lax.scan`` that ``vmap`` batches over scenes and ``jax.grad`` differentiates.
+
+Model (:func:`build_model`, MJCF built from :class:`MjxSceneConfig`)
+-------------------------------------------------------------------
+* Robot: a planar base with joints slide-x, slide-y, hinge-yaw, so ``qpos = [x, y, th]`` is the
+  pose. Each step sets ``qvel = [v cos th, v sin th, w]`` and calls ``mjx.step`` (Euler, no
+  gravity, contacts disabled): ``qpos <- qpos + dt qvel``, exactly the planner's forward-Euler
+  unicycle (:func:`mfneupan_jax.robot.unicycle_step`). A wheel-contact model would need MJX's
+  contact solver, whose ``while_loop`` reverse mode cannot differentiate.
+* Obstacles: ``n`` mocap bodies, each a vertical capsule of radius ``obstacle_radius`` (MJX's
+  ray caster ignores cylinders; a capsule has the same circle at mid-height). Obstacle ``i`` is
+  at ``c_i(t) = c_i + t dt v_i`` (constant velocity; ``active_i`` False parks it far away).
+* Lidar: ``lidar_beams`` rays from the sensor (robot origin, height ``lidar_height``) spread
+  evenly over ``lidar_angle_range`` about the heading, cast with ``mjx.ray`` against the
+  obstacles (the robot's own body excluded). A beam returns ``p = o + r (cos a, sin a)`` when it
+  hits within ``lidar_range_max``.
+
+One step of :func:`rollout` at time ``t``: place the obstacles, cast the lidar, run
+:func:`mfneupan_jax.planner.step` on the returned points (with each point's true obstacle
+velocity when ``planner_velocities``), then apply the action (zero once the robot has collided:
+IR-SIM's ``stop`` mode, ``stop_on_collision``). The sensor is not differentiated
+(the points pass through ``stop_gradient``): gradients flow through the planner's action, the
+robot's motion and the exact clearance below.
+
+Recorded per step (after its motion): the pose, the exact clearance
+``min_i (dist(R(th)^T (c_i - p), robot polygon) - r_i)`` over active obstacles
+(:func:`mfneupan_jax.dune.polygon_clearance`, negative when overlapping), the distance to the goal,
+and the action. An episode *collides* when the clearance drops below 0 and *succeeds* when the
+planner reports arrival before that (:func:`episode_metrics`).
+
+Loss of one episode (:func:`episode_loss`, :class:`LossConfig`), with ``L`` the start-goal
+distance and ``T_e`` the steps::
+
+    progress  = (1 / T_e) sum_t ||p_t - goal|| / L
+    collision = (1 / T_e) sum_t softplus((safe_distance - clearance_t) / temperature) temperature
+    control   = (1 / T_e) sum_t ||u_t||^2
+    loss      = progress_weight progress + collision_weight collision + control_weight control
+
+The planner must use ``pan_early_exit=False`` to be differentiated (its default PAN loop is a
+``while_loop``); :func:`check_differentiable` says so clearly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mfneupan_jax import planner as planner_lib
+from mfneupan_jax.dune import polygon_clearance
+from mfneupan_jax.robot import Robot, rotation
+
+__all__ = [
+    "MjxSceneConfig",
+    "Scene",
+    "MjxEnv",
+    "LossConfig",
+    "Rollout",
+    "build_model",
+    "make_env",
+    "random_scenes",
+    "lidar_scan",
+    "obstacle_positions",
+    "clearance",
+    "rollout",
+    "episode_loss",
+    "episode_metrics",
+    "check_differentiable",
+]
+
+_PARKED = 1.0e3  # where inactive obstacles wait (m), far outside every lidar range
+
+
+@dataclasses.dataclass(frozen=True)
+class MjxSceneConfig:
+    """Static scene settings (hashable).
+
+    Attributes:
+      num_obstacles: ``n`` obstacle slots (static; unused ones are inactive).
+      obstacle_radius: radius of every obstacle (m).
+      lidar_beams: beams per scan; lidar_angle_range: their spread (rad, centred on the heading).
+      lidar_range_max: farthest return (m); lidar_height: height of the beams (m).
+      dt: control period (s); steps: control steps per episode.
+      route_length: the route runs straight from ``(0, 0)`` along ``+x`` for this long (m).
+      speed_min, speed_max: range of the movers' speeds (m/s) in :func:`random_scenes`.
+      static_fraction: expected share of obstacles that stand still on the route.
+      robot_speed: the robot speed (m/s) :func:`random_scenes` times the crossings for.
+    """
+
+    num_obstacles: int = 6
+    obstacle_radius: float = 0.5
+    lidar_beams: int = 100
+    lidar_angle_range: float = math.pi
+    lidar_range_max: float = 10.0
+    lidar_height: float = 0.5
+    dt: float = 0.1
+    steps: int = 100
+    route_length: float = 20.0
+    speed_min: float = 0.3
+    speed_max: float = 1.0
+    static_fraction: float = 0.25
+    robot_speed: float = 4.0
+
+    def __post_init__(self):
+        if self.num_obstacles < 1 or self.lidar_beams < 1 or self.steps < 1:
+            raise ValueError("num_obstacles, lidar_beams and steps must be >= 1")
+        for name in ("obstacle_radius", "lidar_range_max", "lidar_height", "dt", "route_length",
+                     "robot_speed"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"MjxSceneConfig.{name} must be > 0, got {getattr(self, name)}")
+        if not 0 < self.lidar_angle_range <= 2 * math.pi:
+            raise ValueError(f"lidar_angle_range must lie in (0, 2 pi], got {self.lidar_angle_range}")
+        if not 0 <= self.speed_min <= self.speed_max:
+            raise ValueError("need 0 <= speed_min <= speed_max")
+        if not 0 <= self.static_fraction <= 1:
+            raise ValueError(f"static_fraction must lie in [0, 1], got {self.static_fraction}")
+
+    @property
+    def beam_angles(self) -> np.ndarray:
+        """``(B,)`` beam angles in the sensor frame (IR-SIM's spacing: ends included)."""
+        if self.lidar_beams == 1:
+            return np.zeros(1)
+        half = self.lidar_angle_range / 2
+        return np.linspace(-half, half, self.lidar_beams)
+
+    @property
+    def start(self) -> np.ndarray:
+        return np.zeros(3)
+
+    @property
+    def goal(self) -> np.ndarray:
+        return np.array([self.route_length, 0.0])
+
+
+class Scene(NamedTuple):
+    """One scene (a pytree; stack along a leading axis for a batch).
+
+    Attributes:
+      obstacle_pos: ``(n, 2)`` obstacle centres at ``t = 0`` (world, m).
+      obstacle_vel: ``(n, 2)`` constant obstacle velocities (m/s).
+      active: ``(n,)`` bool; inactive obstacles are parked far away.
+    """
+
+    obstacle_pos: jax.Array
+    obstacle_vel: jax.Array
+    active: jax.Array
+
+
+class MjxEnv(NamedTuple):
+    """The MJX model with what a step needs to know about it."""
+
+    model: object  # mjx.Model
+    cfg: MjxSceneConfig
+    robot: Robot
+    robot_body: int
+    obstacle_geoms: np.ndarray  # (n,) geom id of each obstacle
+
+
+def _mjcf(cfg: MjxSceneConfig, robot: Robot) -> str:
+    v = robot.vertex_array
+    half = np.maximum((v.max(0) - v.min(0)) / 2, 1e-3)
+    centre = (v.max(0) + v.min(0)) / 2
+    r = cfg.obstacle_radius
+    obstacles = "\n".join(
+        f'    <body name="obstacle{i}" mocap="true" pos="{_PARKED} {_PARKED + 3 * r * i} 0">'
+        f'<geom name="obstacle{i}" type="capsule" size="{r}" fromto="0 0 0 0 0 {2 * cfg.lidar_height}"'
+        ' contype="0" conaffinity="0" material="plain"/></body>'
+        for i in range(cfg.num_obstacles)
+    )
+    return f"""<mujoco model="mfneupan_diff_drive">
+  <option timestep="{cfg.dt}" gravity="0 0 0" integrator="Euler">
+    <flag contact="disable"/>
+  </option>
+  <asset><material name="plain"/></asset>
+  <worldbody>
+    <body name="robot">
+      <joint name="x" type="slide" axis="1 0 0"/>
+      <joint name="y" type="slide" axis="0 1 0"/>
+      <joint name="yaw" type="hinge" axis="0 0 1"/>
+      <geom name="robot" type="box" size="{half[0]} {half[1]} {cfg.lidar_height}"
+            pos="{centre[0]} {centre[1]} {cfg.lidar_height}" contype="0" conaffinity="0" mass="10"
+            material="plain"/>
+    </body>
+{obstacles}
+  </worldbody>
+</mujoco>"""
+
+
+def build_model(cfg: MjxSceneConfig, robot: Robot):
+    """The C MuJoCo model (``mujoco.MjModel``) of the scene; see the module docstring."""
+    import mujoco
+
+    return mujoco.MjModel.from_xml_string(_mjcf(cfg, robot))
+
+
+def make_env(cfg: MjxSceneConfig, robot: Robot) -> MjxEnv:
+    """Builds the model and puts it on the device (``mjx.put_model``)."""
+    import mujoco
+    from mujoco import mjx
+
+    m = build_model(cfg, robot)
+    body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "robot")
+    geoms = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"obstacle{i}")
+                      for i in range(cfg.num_obstacles)])
+    return MjxEnv(model=mjx.put_model(m), cfg=cfg, robot=robot, robot_body=int(body),
+                  obstacle_geoms=geoms)
+
+
+def random_scenes(key: jax.Array, cfg: MjxSceneConfig, batch: int, robot: Robot) -> Scene:
+    """``batch`` scenes (leading axis) whose movers cross the route when the robot gets there.
+
+    Obstacle ``i`` picks a crossing point ``x_c ~ U(0.25, 0.9) route_length`` on the route and a
+    direction ``phi ~ U(0, 2 pi)``. With probability ``static_fraction`` it stands at ``(x_c, y)``,
+    ``y ~ U(-1, 1)`` m; otherwise it moves at ``s ~ U(speed_min, speed_max)`` along ``phi`` and
+    passes ``(x_c, 0)`` at ``t_c = (x_c / robot_speed) U(0.8, 1.5)``, so it meets a robot that
+    follows the route at about ``robot_speed``. Obstacles that would start within
+    ``circumradius + radius + 0.5`` m of the start are inactive.
+    """
+    n = cfg.num_obstacles
+    k = jax.random.split(key, 6)
+    shape = (batch, n)
+    xc = jax.random.uniform(k[0], shape, minval=0.25, maxval=0.9) * cfg.route_length
+    phi = jax.random.uniform(k[1], shape, maxval=2 * math.pi)
+    speed = jax.random.uniform(k[2], shape, minval=cfg.speed_min, maxval=cfg.speed_max)
+    static = jax.random.uniform(k[3], shape) < cfg.static_fraction
+    tc = xc / cfg.robot_speed * jax.random.uniform(k[4], shape, minval=0.8, maxval=1.5)
+    y_static = jax.random.uniform(k[5], shape, minval=-1.0, maxval=1.0)
+    speed = jnp.where(static, 0.0, speed)
+    vel = speed[..., None] * jnp.stack([jnp.cos(phi), jnp.sin(phi)], -1)
+    cross = jnp.stack([xc, jnp.where(static, y_static, 0.0)], -1)
+    pos = cross - vel * tc[..., None]
+    clear = robot.circumradius + cfg.obstacle_radius + 0.5
+    active = jnp.linalg.norm(pos, axis=-1) > clear
+    return Scene(obstacle_pos=pos.astype(jnp.float32), obstacle_vel=vel.astype(jnp.float32),
+                 active=active)
+
+
+def obstacle_positions(scene: Scene, t, dt: float):
+    """``(n, 2)`` obstacle centres at step ``t`` (inactive ones parked far away, apart)."""
+    n = scene.obstacle_pos.shape[0]
+    parked = jnp.stack([jnp.full((n,), _PARKED), _PARKED + 3.0 * jnp.arange(n)], -1)
+    return jnp.where(scene.active[:, None], scene.obstacle_pos + t * dt * scene.obstacle_vel,
+                     parked.astype(scene.obstacle_pos.dtype))
+
+
+def _mjx_numerics():
+    """MJX's own code relies on implicit rank promotion; allow it there, whatever the caller set."""
+    return jax.numpy_rank_promotion("allow")
+
+
+def _place(env: MjxEnv, data, centres):
+    """``data`` with the obstacles' mocap positions set and the kinematics recomputed."""
+    from mujoco import mjx
+
+    z = jnp.zeros(centres.shape[:-1] + (1,), centres.dtype)
+    data = data.replace(mocap_pos=jnp.concatenate([centres, z], -1))
+    with _mjx_numerics():
+        return mjx.kinematics(env.model, data)
+
+
+def lidar_scan(env: MjxEnv, data, pose):
+    """Casts the lidar from ``pose`` in the placed ``data``.
+
+    Returns:
+      ``(points (B, 2), hit (B,) bool, obstacle (B,) int)``: world points, which beams returned,
+      and the obstacle index each returning beam hit (``-1`` for none).
+    """
+    from mujoco import mjx
+
+    cfg = env.cfg
+    ang = pose[2] + jnp.asarray(cfg.beam_angles, pose.dtype)
+    dirs = jnp.stack([jnp.cos(ang), jnp.sin(ang)], -1)
+    vec = jnp.concatenate([dirs, jnp.zeros_like(ang)[:, None]], -1)
+    pnt = jnp.concatenate([pose[:2], jnp.full((1,), cfg.lidar_height, pose.dtype)])
+    with _mjx_numerics():
+        dist, geom = jax.vmap(
+            lambda v: mjx.ray(env.model, data, pnt, v, bodyexclude=env.robot_body))(vec)
+    hit = (dist >= 0) & (dist <= cfg.lidar_range_max)
+    dist = jnp.where(hit, dist, 0.0)
+    points = pose[None, :2] + dist[:, None] * dirs
+    match = jnp.asarray(env.obstacle_geoms)[None, :] == geom[:, None]
+    obstacle = jnp.where(hit & match.any(-1), jnp.argmax(match, -1), -1)
+    return points, hit, obstacle
+
+
+def clearance(robot: Robot, pose, centres, radius: float, active):
+    """Exact clearance between the robot polygon at ``pose`` and the discs (``inf`` without any)."""
+    q = (centres - pose[None, :2]) @ rotation(pose[2])  # rows R^T (c - p)
+    G = jnp.asarray(robot.G, centres.dtype)
+    h = jnp.asarray(robot.h, centres.dtype)
+    d = polygon_clearance(q, G, h) - radius
+    return jnp.min(jnp.where(active, d, jnp.inf))
+
+
+class Rollout(NamedTuple):
+    """One episode (leading axis: steps; with a batch axis in front under ``vmap``)."""
+
+    poses: jax.Array  # (S, 3) pose after each step (row t: at time (t + 1) dt)
+    actions: jax.Array  # (S, 2) action executed in each step (zero after a collision)
+    clearance: jax.Array  # (S,) exact clearance after each step
+    dist_to_goal: jax.Array  # (S,) after each step
+    arrived: jax.Array  # (S,) bool, the planner reported arrival at the step's start
+    num_points: jax.Array  # (S,) int, lidar returns
+
+
+def check_differentiable(planner_cfg: planner_lib.PlannerConfig) -> None:
+    """Raises ``ValueError`` unless the planner's PAN loop can be reverse-differentiated."""
+    if planner_cfg.pan_early_exit:
+        raise ValueError(
+            "the planner's PAN loop is a while_loop (pan_early_exit=True), which reverse-mode "
+            "autodiff cannot differentiate; set planner.pan_early_exit=false to tune through it"
+        )
+
+
+def rollout(
+    params: planner_lib.PlannerParams,
+    planner_cfg: planner_lib.PlannerConfig,
+    env: MjxEnv,
+    scene: Scene,
+    path,
+    planner_velocities: bool = True,
+    remat: bool = True,
+    truncation: int = 0,
+    stop_on_collision: bool = True,
+) -> Rollout:
+    """One closed-loop episode of ``env.cfg.steps`` control steps (pure; ``vmap`` over scenes).
+
+    Args:
+      params: planner weights and DUNE (differentiable).
+      planner_cfg: static planner settings (``receding`` steps of ``env.cfg.dt``).
+      env: from :func:`make_env`; scene: one :class:`Scene`; path: the route
+        (:func:`mfneupan_jax.planner.make_path` of ``[start, goal]``).
+      planner_velocities: hand the planner each point's true obstacle velocity (as
+        ``planner=neupan_gtvel`` in IR-SIM); False: single-frame points only.
+      remat: recompute each step in the backward pass (``jax.checkpoint``) instead of storing
+        its intermediates: memory per episode stays at one step's.
+      truncation: ``k > 0``: truncated backpropagation through time, the carried simulator and
+        planner state is cut from the gradient every ``k`` steps (the loss at step ``t`` sees
+        the weights through the last ``<= k`` actions only); ``0``: through the whole episode.
+        Closed-loop sensitivities grow with the horizon (a nudge now changes which obstacle
+        points the planner sees later), so full-episode gradients can be huge and useless.
+      stop_on_collision: once the clearance is below 0 the robot stands still for the rest of
+        the episode (IR-SIM's ``stop`` collision mode), so a collision costs the remaining
+        progress instead of driving on through the obstacle.
+    """
+    from mujoco import mjx
+
+    cfg = env.cfg
+    if abs(planner_cfg.step_time - cfg.dt) > 1e-9:
+        raise ValueError(f"planner step_time {planner_cfg.step_time} != scene dt {cfg.dt}")
+    m = env.model
+    start = jnp.asarray(cfg.start, jnp.float32)
+    goal = jnp.asarray(cfg.goal, jnp.float32)
+    data = mjx.make_data(m).replace(qpos=start)
+    pstate = planner_lib.init_state(planner_cfg, path, start)
+    collided = jnp.zeros((), bool)
+
+    def body(carry, t):
+        if truncation > 0:
+            cut = (t % truncation) == 0
+            carry = jax.tree.map(lambda a: jnp.where(cut, jax.lax.stop_gradient(a), a), carry)
+        data, pstate, collided = carry
+        pose = data.qpos[:3]
+        centres = obstacle_positions(scene, t, cfg.dt)
+        data = _place(env, data, centres)
+        points, hit, obstacle = lidar_scan(env, data, jax.lax.stop_gradient(pose))
+        vel = jnp.where((obstacle >= 0)[:, None], scene.obstacle_vel[jnp.maximum(obstacle, 0)], 0.0)
+        out = planner_lib.step(
+            params, planner_cfg, pstate, pose, jax.lax.stop_gradient(points), hit,
+            vel if planner_velocities else None,
+        )
+        action = out.action
+        if stop_on_collision:
+            action = jnp.where(collided, jnp.zeros_like(action), action)
+        v, w = action[0], action[1]
+        qvel = jnp.stack([v * jnp.cos(pose[2]), v * jnp.sin(pose[2]), w])
+        with _mjx_numerics():
+            data = mjx.step(m, data.replace(qvel=qvel.astype(data.qvel.dtype)))
+        nxt = data.qpos[:3]
+        clr = clearance(env.robot, nxt, obstacle_positions(scene, t + 1, cfg.dt),
+                        cfg.obstacle_radius, scene.active)
+        rec = Rollout(
+            poses=nxt,
+            actions=action,
+            clearance=clr,
+            dist_to_goal=jnp.linalg.norm(nxt[:2] - goal),
+            arrived=out.arrived,
+            num_points=jnp.sum(hit).astype(jnp.int32),
+        )
+        return (data, out.state, collided | (clr < 0)), rec
+
+    step_fn = jax.checkpoint(body) if remat else body
+    _, rec = jax.lax.scan(step_fn, (data, pstate, collided), jnp.arange(cfg.steps))
+    return rec
+
+
+@dataclasses.dataclass(frozen=True)
+class LossConfig:
+    """Weights of :func:`episode_loss` (see the module docstring)."""
+
+    progress_weight: float = 1.0
+    collision_weight: float = 10.0
+    control_weight: float = 0.0
+    safe_distance: float = 0.2
+    temperature: float = 0.05
+
+    def __post_init__(self):
+        if self.temperature <= 0:
+            raise ValueError(f"LossConfig.temperature must be > 0, got {self.temperature}")
+
+
+def episode_loss(rec: Rollout, cfg: MjxSceneConfig, loss_cfg: LossConfig = LossConfig()):
+    """Scalar loss of one episode and its terms (a dict of scalars)."""
+    progress = jnp.mean(rec.dist_to_goal) / cfg.route_length
+    clr = jnp.minimum(rec.clearance, 10.0)  # no obstacle: inf -> a finite, flat value
+    tau = loss_cfg.temperature
+    collision = jnp.mean(jax.nn.softplus((loss_cfg.safe_distance - clr) / tau) * tau)
+    control = jnp.mean(jnp.sum(rec.actions**2, -1))
+    loss = (loss_cfg.progress_weight * progress + loss_cfg.collision_weight * collision
+            + loss_cfg.control_weight * control)
+    return loss, {"progress": progress, "collision": collision, "control": control}
+
+
+def episode_metrics(rec: Rollout, cfg: MjxSceneConfig) -> dict:
+    """Outcome of each episode of a (batched) rollout, as numpy arrays.
+
+    ``success``: the planner reported arrival before any collision; ``collision``: the
+    clearance went below 0 before arrival; ``time_s``: time of arrival (``nan`` if none);
+    ``min_clearance_m`` over the episode; ``path_m``: length driven until arrival, collision or
+    the end of the episode.
+    """
+    clr = np.asarray(rec.clearance, np.float64)
+    arrived = np.asarray(rec.arrived)
+    poses = np.asarray(rec.poses, np.float64)
+    squeeze = clr.ndim == 1
+    if squeeze:
+        clr, arrived, poses = clr[None], arrived[None], poses[None]
+    B, S = clr.shape
+    col = clr < 0
+    first_col = np.where(col.any(1), col.argmax(1), S)  # step whose motion made contact
+    first_arr = np.where(arrived.any(1), arrived.argmax(1), S)  # arrived before this step
+    success = first_arr <= first_col
+    end = np.minimum(first_col + 1, first_arr)  # steps driven
+    start = np.broadcast_to(np.asarray(cfg.start, np.float64)[:2], (B, 1, 2))
+    seg = np.linalg.norm(np.diff(np.concatenate([start, poses[..., :2]], 1), axis=1), axis=-1)
+    steps = np.arange(S)[None, :]
+    out = {
+        "success": success & (first_arr < S),
+        "collision": first_col < first_arr,
+        "time_s": np.where(first_arr < S, first_arr * cfg.dt, np.nan),
+        "min_clearance_m": np.min(np.where(np.isfinite(clr), clr, np.inf), axis=1),
+        "path_m": np.sum(np.where(steps < end[:, None], seg, 0.0), axis=1),
+    }
+    return {k: v[0] for k, v in out.items()} if squeeze else out
