@@ -102,7 +102,7 @@ class MjxSceneConfig:
     lidar_range_max: float = 10.0
     lidar_height: float = 0.5
     dt: float = 0.1
-    steps: int = 100
+    steps: int = 120
     route_length: float = 20.0
     speed_min: float = 0.3
     speed_max: float = 1.0
@@ -170,7 +170,7 @@ def _mjcf(cfg: MjxSceneConfig, robot: Robot) -> str:
     centre = (v.max(0) + v.min(0)) / 2
     r = cfg.obstacle_radius
     obstacles = "\n".join(
-        f'    <body name="obstacle{i}" mocap="true" pos="{_PARKED} {_PARKED + 3 * r * i} 0">'
+        f'    <body name="obstacle{i}" mocap="true" pos="{_PARKED} {_PARKED + 3.0 * i} 0">'
         f'<geom name="obstacle{i}" type="capsule" size="{r}" fromto="0 0 0 0 0 {2 * cfg.lidar_height}"'
         ' contype="0" conaffinity="0" material="plain"/></body>'
         for i in range(cfg.num_obstacles)
@@ -415,6 +415,9 @@ class LossConfig:
     def __post_init__(self):
         if self.temperature <= 0:
             raise ValueError(f"LossConfig.temperature must be > 0, got {self.temperature}")
+        for name in ("progress_weight", "collision_weight", "control_weight"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"LossConfig.{name} must be >= 0, got {getattr(self, name)}")
 
 
 def episode_loss(rec: Rollout, cfg: MjxSceneConfig, loss_cfg: LossConfig = LossConfig()):
