@@ -12,5 +12,8 @@ repeats: 300         # timed calls per measurement (after warm-up)
 warmup: 20
 batches: [1, 64, 512]
 batch_repeats: 10    # timed calls per throughput batch size
+mjx_batches: [1, 16]  # batched MJX closed-loop rollouts (mfneupan_jax.sim.mjx_env); [] skips them
+mjx_steps: 50         # control steps per rollout
+mjx_repeats: 3        # timed rollouts per batch size
 time_perception: true  # also time perception + prediction (scan and 3-D cloud)
 train_dune: true     # also train DUNE with train/dune and report time and accuracy
