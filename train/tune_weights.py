@@ -5,13 +5,14 @@
     python train/tune_weights.py planner=neupan planner_velocities=false wandb.mode=offline
 
 Each iteration draws ``tune.batch`` fresh scenes (movers crossing a straight 20 m route,
-:func:`mfneupan_jax.sim.mjx_env.random_scenes`), estimates the gradient of the smoothed loss in
-``log w`` from ``2 tune.pairs`` perturbed weight sets (:mod:`mfneupan_jax.tuning`) and takes an
-Adam step. Held-out scenes are scored before and after. Writes to ``out_dir``:
-``tune_weights.json`` (settings, per-iteration history, held-out results), ``tune_weights.csv``
-(the history), ``tune_weights.png`` and ``tuned_weights.yaml``, which a planner takes as
-``planner.weights`` (``python eval/run_irsim.py planner=neupan +planner.weights.rho_1=...``, or
-merge the file into a planner config).
+:func:`mfneupan_jax.sim.mjx_env.random_scenes`), estimates the gradient of the loss in ``log w``
+(``tune.gradient=smoothed``: from ``2 tune.pairs`` perturbed weight sets; ``pathwise``: by
+``jax.grad`` through the rollouts; :mod:`mfneupan_jax.tuning`) and takes an Adam step. Held-out
+scenes are scored before and after, paired (exact McNemar p of the successes gained and lost).
+Writes to ``out_dir``: ``tune_weights.json`` (settings, per-iteration history, held-out results
+per scene), ``tune_weights.csv`` (the history), ``tune_weights.png`` and ``tuned_weights.yaml``,
+the weights found, for a planner's ``weights`` (``python eval/run_irsim.py planner=neupan
+planner.weights.rho_1=...``, or merge the file into a planner config).
 """
 
 from __future__ import annotations
