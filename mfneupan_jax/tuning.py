@@ -7,9 +7,10 @@ mean :func:`~mfneupan_jax.sim.mjx_env.episode_loss` over a batch of scenes.
 
 Gradient estimator (:func:`smoothed_gradient`): the closed loop is discontinuous in the weights
 (a small change decides on which side of an obstacle the robot passes, or whether it touches it),
-so the pathwise derivative of one episode says little about the loss a step away: on 60-80-step
-episodes of the default scene, cut every 1 or 5 steps, it was 10^4 to 10^5 times smaller than
-central finite differences of 2 %. The tuner follows the gradient of the Gaussian-smoothed objective
+so the pathwise derivative says little about the loss a step away. On four 80-step default
+scenes, central differences of 2 % in ``log (rho_1, eta, d_max)`` were ``(-9.2, 12.5, 12.4)``,
+the derivative cut every 10 steps ``(-0.003, -0.003, -0.066)`` and the uncut one
+``(1.5e4, -7.7e3, 1.8e7)``. The tuner follows the gradient of the Gaussian-smoothed objective
 ``L_sigma(theta) = E_eps[L(theta + sigma eps)]``, ``eps ~ N(0, I)``, with antithetic pairs::
 
     g = 1 / (2 n sigma) sum_{i=1..n} (L(theta + sigma eps_i) - L(theta - sigma eps_i)) eps_i
