@@ -1,8 +1,9 @@
 # Tune planner weights end to end on batched MJX rollouts (mfneupan_jax.tuning):
 #   python train/tune_weights.py                                   # rho_1 and eta of planner=neupan
 #   python train/tune_weights.py tune.names=[rho_1,eta,d_max] tune.iterations=40
-# The planner group must hold plain PlannerConfig keys (neupan, neupan_gtvel); the scene hands the
-# planner true obstacle velocities when planner_velocities is true.
+#   python train/tune_weights.py planner=mfneupan                  # perception in the loop
+# planner=neupan / neupan_gtvel: the single-frame planner on the lidar points; planner=mfneupan /
+# mfneupan_gtvel: perception, prediction and the multi-frame set run in the loop.
 defaults:
   - planner: neupan
   - robot: diff
@@ -40,7 +41,8 @@ tune:                      # mfneupan_jax.tuning.TuneConfig
   max_grad_norm: 1.0
   gradient: smoothed       # smoothed (antithetic Gaussian smoothing) | pathwise (jax.grad, truncated)
   truncation: 10           # pathwise: steps between gradient cuts (0: none)
-planner_velocities: true   # the planner sees each lidar point's true obstacle velocity
+planner_velocities: null   # true: the planner (mfneupan: perception) gets each lidar point's true
+                           # obstacle velocity; null: true for neupan*, *_gtvel, false for mfneupan
 out_dir: ${hydra:runtime.output_dir}   # tune_weights.json / .csv / .png, tuned_weights.yaml
 progress_bar: true
 plot: true

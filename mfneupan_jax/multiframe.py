@@ -54,6 +54,7 @@ __all__ = [
     "MultiFrameSet",
     "assemble",
     "perceive_predict",
+    "mf_planner_step",
     "bench_perception",
     "MfNeuPAN",
     "MfNeuPANController",
@@ -305,18 +306,42 @@ def bench_perception(
 # ----------------------------------------------------------------------------- controller
 
 
-def _mf_planner_step(leaves, treedef, plcfg, pcfg, qcfg, mcfg, pstate, plstate, key, cloud, cmask,
-                     pose, true_velocities=None):
+def mf_planner_step(pparams, plcfg, pcfg: PerceptionConfig, qcfg: PredictionConfig,
+                    mcfg: MultiFrameConfig, pstate: PerceptionState, plstate, key, cloud, cmask,
+                    pose, true_velocities=None):
+    """One MfNeuPAN control step from raw points (pure; jit with the configs static).
+
+    Perception, prediction and assembly (:func:`perceive_predict`), then
+    :func:`mfneupan_jax.planner.step` on the multi-frame set.
+
+    Args:
+      pparams: :class:`mfneupan_jax.planner.PlannerParams`; plcfg: its ``PlannerConfig``.
+      pcfg, qcfg, mcfg: perception, prediction and multi-frame configs.
+      pstate: :class:`PerceptionState`; plstate: ``PlannerState``; key: prediction key.
+      cloud, cmask: sensor-frame points ``(N, 2 | 3)`` and their mask; pose: ``(3,)`` world.
+      true_velocities: the oracle ablation's per-row velocities (simulation only), or ``None``.
+
+    Returns:
+      ``(PlannerOutput, new PerceptionState, new key, MultiFrameSet, PerceptionOutput)``.
+
+    Only the planner is differentiable: perception sees the pose through ``stop_gradient`` (its
+    DBSCAN and association loops are ``while_loop`` loops, and the points are measurements), so
+    ``jax.grad`` of a closed loop flows through the planner's use of the pose and its weights.
+    """
     from mfneupan_jax import planner as planner_lib  # noqa: PLC0415
 
-    pparams = jax.tree.unflatten(treedef, leaves)  # flat: see planner._step_flat_jit
-    pstate, key, mf, per, pred = perceive_predict(pcfg, qcfg, mcfg, pstate, key, cloud, cmask, pose,
-                                                  true_velocities)
+    pstate, key, mf, per, _ = perceive_predict(pcfg, qcfg, mcfg, pstate, key, cloud, cmask,
+                                               lax.stop_gradient(pose), true_velocities)
     # virtual points already sit at future positions: the planner does not move them again
     vel = jnp.where((mf.source == 2)[:, None], 0.0, mf.velocities) if mcfg.planner_velocities else None
     out = planner_lib.step(pparams, plcfg, plstate, pose, mf.points, mf.mask, vel, mf.weights,
                            mf.step_index)
     return out, pstate, key, mf, per
+
+
+def _mf_planner_step(leaves, treedef, *args):
+    # flat params: see planner._step_flat_jit
+    return mf_planner_step(jax.tree.unflatten(treedef, leaves), *args)
 
 
 _mf_planner_step_jit = jax.jit(_mf_planner_step, static_argnums=(1, 2, 3, 4, 5))

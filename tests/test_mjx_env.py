@@ -2,6 +2,7 @@
 rollout's gradient against finite differences, the smoothed-gradient estimator against analytic
 smoothed objectives, and the tuning entry point end to end."""
 
+import dataclasses
 import json
 import math
 import os
@@ -127,8 +128,12 @@ def test_episode_metrics_hand_case():
         dist_to_goal=jnp.zeros((2, 4)),
         arrived=jnp.array([[False, False, True, True], [False, False, False, True]]),
         num_points=jnp.zeros((2, 4), jnp.int32),
+        velocity_sq_error=jnp.array([[0.0, 0.5, 0.5, 0.0], [0.0, 0.0, 0.0, 0.0]]),
+        velocity_count=jnp.array([[0, 1, 1, 2], [0, 0, 0, 0]], jnp.int32),
     )
     m = M.episode_metrics(rec, cfg)
+    np.testing.assert_allclose(m["velocity_rmse"][0], 0.5)  # sqrt(1 / 4)
+    assert np.isnan(m["velocity_rmse"][1])  # no perceived points
     assert m["success"].tolist() == [True, False]
     assert m["collision"].tolist() == [False, True]
     np.testing.assert_allclose(m["time_s"][0], 0.2)
@@ -281,6 +286,101 @@ def test_tune_weights_entry_point_writes_results(tmp_path):
     for f in ("tune_weights.csv", "tune_weights.png", "tuned_weights.yaml"):
         assert (tmp_path / f).stat().st_size > 0
     assert "held-out scenes" in res.stdout
+    assert out["settings"]["planner_velocities"] is True  # single frame: true velocities by default
+    assert out["settings"]["multiframe_perception"] is False
+    # MfNeuPAN with perception in the loop: velocities estimated from the points
+    mf = subprocess.run(cmd[:-1] + ["planner=mfneupan", "tune.iterations=1", f"hydra.run.dir={tmp_path}/mf"],
+                        cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert mf.returncode == 0, mf.stderr[-3000:]
+    out = json.loads((tmp_path / "mf" / "tune_weights.json").read_text())
+    assert out["settings"]["multiframe_perception"] is True
+    assert out["settings"]["planner_velocities"] is False
+    assert out["held_out_before"]["mean_velocity_rmse"] >= 0
+    assert "velocity RMSE" in mf.stdout
     bad = subprocess.run(cmd[:2] + ["tune.names=[rho1]", f"hydra.run.dir={tmp_path}/b"],
                          cwd=tmp_path, env=env, capture_output=True, text=True)
     assert bad.returncode != 0 and "unknown weight" in bad.stderr
+
+
+# ----------------------------------------------------------------------------- MfNeuPAN in the loop
+
+
+@pytest.fixture(scope="module")
+def mfneupan():
+    """MfNeuPAN as ``planner=mfneupan`` composes it (fixed PAN loop, as the tuner runs it)."""
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from mfneupan_jax.multiframe import MfNeuPAN
+
+    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base=None):
+        c = compose("tune_weights", ["planner=mfneupan"])
+        planner = OmegaConf.to_container(c.planner, resolve=True)
+        robot = OmegaConf.to_container(c.robot, resolve=True)
+    return MfNeuPAN.from_dict(dict(planner, pan_early_exit=False), robot)
+
+
+def _movers_scene():
+    return M.Scene(obstacle_pos=jnp.array([[6.0, 3.0], [9.0, -0.8], [4.0, -2.0]], jnp.float32),
+                   obstacle_vel=jnp.array([[0.0, -0.8], [0.0, 0.0], [0.5, 0.3]], jnp.float32),
+                   active=jnp.array([True, True, True]))
+
+
+def test_mfneupan_rollout_matches_the_controller_on_the_same_scans(mfneupan):
+    # the loop's perception state, sensor frame and planner call are MfNeuPAN.step's: replaying
+    # the rollout's scans through the numpy controller gives the same actions (rounding only:
+    # the jitted scan fuses differently, and the closed loop amplifies rounding within ~10 steps)
+    from mujoco import mjx
+
+    cfg = M.MjxSceneConfig(num_obstacles=3, steps=5)
+    env = M.make_env(cfg, mfneupan.planner.robot)
+    pcfg, spec = mfneupan.planner.cfg, M.MultiFrameSpec.of(mfneupan)
+    route = np.array([[0, 0, 0], [cfg.route_length, 0, 0]])
+    path = P.make_path(pcfg, route)
+    scene = _movers_scene()
+    rec = jax.jit(lambda s: M.rollout(mfneupan.planner.params, pcfg, env, s, path,
+                                      planner_velocities=False, multiframe=spec))(scene)
+    assert np.all(np.asarray(rec.velocity_count) > 0)
+    mfneupan.set_path(route)
+    mfneupan.reset(np.zeros(3))
+    data = mjx.make_data(env.model)
+    pose = np.zeros(3)
+    for t in range(cfg.steps):
+        data = M._place(env, data, M.obstacle_positions(scene, t, cfg.dt))
+        pts, hit, _ = M.lidar_scan(env, data, jnp.asarray(pose, jnp.float32))
+        pts, hit = np.asarray(pts, np.float64), np.asarray(hit)
+        out, diag = mfneupan.step(pose, pts[hit], frame="world")
+        np.testing.assert_allclose(np.asarray(out.action), np.asarray(rec.actions[t]), atol=1e-3)
+        pose = np.asarray(rec.poses[t], np.float64)
+    assert diag["counters"]["n_tracks"] == 3
+
+
+def test_mfneupan_rollout_estimates_velocities_and_the_oracle_is_exact(mfneupan):
+    cfg = M.MjxSceneConfig(num_obstacles=3, steps=30)
+    env = M.make_env(cfg, mfneupan.planner.robot)
+    pcfg, spec = mfneupan.planner.cfg, M.MultiFrameSpec.of(mfneupan)
+    path = P.make_path(pcfg, np.array([[0, 0, 0], [cfg.route_length, 0, 0]]))
+    one = M.Scene(obstacle_pos=jnp.array([[9.0, 4.0], [0.0, 0.0], [0.0, 0.0]], jnp.float32),
+                  obstacle_vel=jnp.array([[0.0, -0.6], [0.0, 0.0], [0.0, 0.0]], jnp.float32),
+                  active=jnp.array([True, False, False]))
+    scenes = jax.tree.map(lambda a, b: jnp.stack([a, b]), one, _movers_scene())
+
+    def run(oracle):
+        f = lambda s: M.rollout(mfneupan.planner.params, pcfg, env, s, path,  # noqa: E731
+                                planner_velocities=oracle, multiframe=spec)
+        return jax.jit(jax.vmap(f))(scenes)
+
+    rec = run(False)
+    sq, n = np.asarray(rec.velocity_sq_error), np.asarray(rec.velocity_count)
+    assert np.all(n[:, :20] > 0)
+    # a lone constant-velocity mover: the tracker settles within a second
+    late = np.sqrt(sq[0, 10:].sum() / n[0, 10:].sum())
+    assert late < 0.15, late
+    m = M.episode_metrics(rec, cfg)
+    assert np.all(np.isfinite(m["velocity_rmse"])) and not m["collision"].any()
+    oracle = run(True)  # true velocities replace the estimates: no error left
+    assert float(np.max(np.asarray(oracle.velocity_sq_error))) < 1e-10
+    assert np.asarray(oracle.velocity_count).sum() > 0
+    with pytest.raises(ValueError, match="horizon"):
+        bad = spec._replace(multiframe=dataclasses.replace(spec.multiframe, horizon=pcfg.receding + 1))
+        M.rollout(mfneupan.planner.params, pcfg, env, one, path, multiframe=bad)

@@ -3,6 +3,12 @@
     python train/tune_weights.py                                  # planner=neupan, 20 iterations
     python train/tune_weights.py tune.names=[rho_1,eta,d_max] tune.iterations=40 scene.steps=150
     python train/tune_weights.py planner=neupan planner_velocities=false wandb.mode=offline
+    python train/tune_weights.py planner=mfneupan                 # perception in the loop
+
+With ``planner=mfneupan`` the rollouts run MfNeuPAN's perception, prediction and multi-frame set
+in the loop from the lidar points alone (:class:`mfneupan_jax.sim.mjx_env.MultiFrameSpec`);
+``planner_velocities`` (default: true for single-frame planners, as ``neupan_gtvel``; false for
+``mfneupan``) hands the planner, or perception, the true obstacle velocities.
 
 Each iteration draws ``tune.batch`` fresh scenes (movers crossing a straight 20 m route,
 :func:`mfneupan_jax.sim.mjx_env.random_scenes`), estimates the gradient of the loss in ``log w``
@@ -35,11 +41,13 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import optax  # noqa: E402
 import yaml  # noqa: E402
+from hydra.core.hydra_config import HydraConfig  # noqa: E402
 from hydra.utils import get_original_cwd  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from mfneupan_jax.config import from_dict, to_dict  # noqa: E402
+from mfneupan_jax.multiframe import MfNeuPAN  # noqa: E402
 from mfneupan_jax.planner import Planner, make_path  # noqa: E402
 from mfneupan_jax.sim import mjx_env  # noqa: E402
 from mfneupan_jax.sim.stats import mcnemar_exact  # noqa: E402
@@ -65,6 +73,9 @@ def _summary(metrics: dict, losses) -> dict:
         "mean_time_s": float(np.mean(t)) if t.size else None,
         "mean_min_clearance_m": float(np.mean(metrics["min_clearance_m"])),
         "mean_loss": float(np.mean(losses)),
+        # perception's point-velocity error (planner=mfneupan only; mean of the episodes' RMS)
+        "mean_velocity_rmse": (float(np.nanmean(metrics["velocity_rmse"]))
+                               if np.any(np.isfinite(metrics["velocity_rmse"])) else None),
     }
 
 
@@ -72,6 +83,8 @@ def _table(before: dict, after: dict) -> str:
     rows = [("success", "success"), ("collision", "collision"), ("timeout", "timeout"),
             ("mean time to goal (s)", "mean_time_s"), ("mean min clearance (m)", "mean_min_clearance_m"),
             ("mean loss", "mean_loss")]
+    if before["mean_velocity_rmse"] is not None:
+        rows.append(("velocity RMSE (m/s)", "mean_velocity_rmse"))
     fmt = lambda v: "-" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))  # noqa: E731
     lines = [f"{'held-out scenes':<24} {'before':>10} {'after':>10}", "-" * 46]
     lines += [f"{name:<24} {fmt(before[k]):>10} {fmt(after[k]):>10}" for name, k in rows]
@@ -82,12 +95,19 @@ def _table(before: dict, after: dict) -> str:
 def main(cfg: DictConfig) -> dict:
     raw = OmegaConf.to_container(cfg, resolve=True)
     planner_raw = dict(raw["planner"])
-    if "perception" in planner_raw or "multiframe" in planner_raw:
-        raise ValueError("tune_weights runs single-frame planners (planner=neupan or neupan_gtvel); "
-                         "the MJX rollouts have no multi-frame perception")
     planner_raw["pan_early_exit"] = False  # the rollouts are vmapped; a fixed loop costs the same
-    planner = Planner.from_dict(planner_raw, raw["robot"])
+    multi = "perception" in planner_raw or "multiframe" in planner_raw
+    if multi:  # planner=mfneupan: perception, prediction and the multi-frame set in the loop
+        mf = MfNeuPAN.from_dict(planner_raw, raw["robot"])
+        planner, spec = mf.planner, mjx_env.MultiFrameSpec.of(mf)
+    else:
+        planner, spec = Planner.from_dict(planner_raw, raw["robot"]), None
     pcfg, robot = planner.cfg, planner.robot
+    velocities = raw["planner_velocities"]
+    if velocities is None:  # true velocities for single-frame planners and *_gtvel oracles
+        choice = HydraConfig.get().runtime.choices.get("planner") or ""
+        velocities = not multi or choice.endswith("_gtvel")
+    velocities = bool(velocities)
     scene_cfg = from_dict(mjx_env.MjxSceneConfig, raw["scene"])
     loss_cfg = from_dict(mjx_env.LossConfig, raw["loss"])
     tune = from_dict(TuneConfig, dict(raw["tune"], names=tuple(raw["tune"]["names"])))
@@ -109,12 +129,11 @@ def main(cfg: DictConfig) -> dict:
     path = make_path(pcfg, np.array([[*scene_cfg.start], [*scene_cfg.goal, 0.0]]))
     base = planner.params
     names = tune.names
-    velocities = bool(raw["planner_velocities"])
 
     def scene_losses(theta, scenes, truncation=0):
         params = base._replace(weights=with_log_weights(base.weights, names, theta))
         recs = jax.vmap(lambda s: mjx_env.rollout(params, pcfg, env, s, path, velocities,
-                                                  truncation=truncation))(scenes)
+                                                  truncation=truncation, multiframe=spec))(scenes)
         losses, _ = jax.vmap(lambda r: mjx_env.episode_loss(r, scene_cfg, loss_cfg))(recs)
         return losses, recs
 
@@ -177,7 +196,8 @@ def main(cfg: DictConfig) -> dict:
     initial = {n: float(jnp.exp(theta0[i])) for i, n in enumerate(names)}
     result = {
         "settings": {"planner": planner_raw, "scene": to_dict(scene_cfg), "loss": to_dict(loss_cfg),
-                     "tune": to_dict(tune), "planner_velocities": velocities},
+                     "tune": to_dict(tune), "planner_velocities": velocities,
+                     "multiframe_perception": multi},
         "initial_weights": initial,
         "tuned_weights": tuned,
         "held_out_before": before,

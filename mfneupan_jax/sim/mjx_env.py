@@ -19,12 +19,22 @@ Model (:func:`build_model`, MJCF built from :class:`MjxSceneConfig`)
   obstacles (the robot's own body excluded). A beam returns ``p = o + r (cos a, sin a)`` when it
   hits within ``lidar_range_max``.
 
-One step of :func:`rollout` at time ``t``: place the obstacles, cast the lidar, run
-:func:`mfneupan_jax.planner.step` on the returned points (with each point's true obstacle
-velocity when ``planner_velocities``), then apply the action (zero once the robot has collided:
-IR-SIM's ``stop`` mode, ``stop_on_collision``). The sensor is not differentiated
-(the points pass through ``stop_gradient``): gradients flow through the planner's action, the
-robot's motion and the exact clearance below.
+One step of :func:`rollout` at time ``t``: place the obstacles, cast the lidar, run the planner
+on the returned points, then apply the action (zero once the robot has collided: IR-SIM's
+``stop`` mode, ``stop_on_collision``). Two planners:
+
+* single frame (``multiframe=None``): :func:`mfneupan_jax.planner.step` on the lidar points, with
+  each point's true obstacle velocity when ``planner_velocities`` (as ``planner=neupan_gtvel``);
+* MfNeuPAN (``multiframe=``:class:`MultiFrameSpec`): the lidar is cast from the perception
+  config's sensor mount, its returns go to :func:`mfneupan_jax.multiframe.mf_planner_step` in
+  the sensor frame, and perception (clustering, tracking, history, prediction) runs in the loop
+  with its state carried from step to step, as ``planner=mfneupan`` in IR-SIM. The velocities
+  are estimated from the points; ``planner_velocities`` hands perception the true ones instead
+  (the ``mfneupan_gtvel`` oracle).
+
+The sensor is not differentiated (the points and perception's pose pass through
+``stop_gradient``): gradients flow through the planner's action, the robot's motion and the
+exact clearance below.
 
 Recorded per step (after its motion): the pose, the exact clearance
 ``min_i (dist(R(th)^T (c_i - p), robot polygon) - r_i)`` over active obstacles
@@ -54,14 +64,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mfneupan_jax import multiframe as multiframe_lib
+from mfneupan_jax import perception as perception_lib
 from mfneupan_jax import planner as planner_lib
 from mfneupan_jax.dune import polygon_clearance
+from mfneupan_jax.multiframe import MultiFrameConfig
+from mfneupan_jax.perception import PerceptionConfig
+from mfneupan_jax.prediction import PredictionConfig
 from mfneupan_jax.robot import Robot, rotation
 
 __all__ = [
     "MjxSceneConfig",
     "Scene",
     "MjxEnv",
+    "MultiFrameSpec",
     "LossConfig",
     "Rollout",
     "build_model",
@@ -152,6 +168,31 @@ class Scene(NamedTuple):
     obstacle_pos: jax.Array
     obstacle_vel: jax.Array
     active: jax.Array
+
+
+class MultiFrameSpec(NamedTuple):
+    """Static settings of MfNeuPAN's perception in the loop (hashable; see :func:`rollout`).
+
+    ``MultiFrameSpec.of(mf)`` takes them from a :class:`mfneupan_jax.multiframe.MfNeuPAN`.
+    """
+
+    perception: PerceptionConfig
+    prediction: PredictionConfig
+    multiframe: MultiFrameConfig
+    seed: int = 0  # prediction key
+
+    @classmethod
+    def of(cls, mf) -> "MultiFrameSpec":
+        return cls(mf.perception_cfg, mf.prediction_cfg, mf.multiframe_cfg, int(mf.seed))
+
+    def validate(self, planner_cfg: planner_lib.PlannerConfig, dt: float) -> None:
+        """Raises ``ValueError`` when the configs disagree with the planner or the scene."""
+        if self.multiframe.horizon != planner_cfg.receding:
+            raise ValueError(f"multiframe.horizon={self.multiframe.horizon} differs from the "
+                             f"planner's receding={planner_cfg.receding}")
+        for name, cfg in (("perception", self.perception), ("prediction", self.prediction)):
+            if abs(cfg.dt - dt) > 1e-9:
+                raise ValueError(f"{name}.dt={cfg.dt} differs from the scene dt={dt}")
 
 
 class MjxEnv(NamedTuple):
@@ -291,6 +332,12 @@ def lidar_scan(env: MjxEnv, data, pose):
     return points, hit, obstacle
 
 
+def _sensor_pose(pcfg: PerceptionConfig, pose):
+    """World pose ``[x, y, heading]`` of the sensor mounted as ``pcfg`` says on the robot at ``pose``."""
+    off = jnp.asarray(pcfg.sensor_offset[:2], pose.dtype)
+    return jnp.concatenate([pose[:2] + rotation(pose[2]) @ off, pose[2:3] + pcfg.sensor_yaw])
+
+
 def clearance(robot: Robot, pose, centres, radius: float, active):
     """Exact clearance between the robot polygon at ``pose`` and the discs (``inf`` without any)."""
     q = (centres - pose[None, :2]) @ rotation(pose[2])  # rows R^T (c - p)
@@ -309,6 +356,8 @@ class Rollout(NamedTuple):
     dist_to_goal: jax.Array  # (S,) after each step
     arrived: jax.Array  # (S,) bool, the planner reported arrival at the step's start
     num_points: jax.Array  # (S,) int, lidar returns
+    velocity_sq_error: jax.Array  # (S,) sum over perceived obstacle points of |v_hat - v|^2
+    velocity_count: jax.Array  # (S,) int, points in that sum (0 without multi-frame perception)
 
 
 def check_differentiable(planner_cfg: planner_lib.PlannerConfig) -> None:
@@ -330,6 +379,7 @@ def rollout(
     remat: bool = True,
     truncation: int = 0,
     stop_on_collision: bool = True,
+    multiframe: MultiFrameSpec | None = None,
 ) -> Rollout:
     """One closed-loop episode of ``env.cfg.steps`` control steps (pure; ``vmap`` over scenes).
 
@@ -339,7 +389,9 @@ def rollout(
       env: from :func:`make_env`; scene: one :class:`Scene`; path: the route
         (:func:`mfneupan_jax.planner.make_path` of ``[start, goal]``).
       planner_velocities: hand the planner each point's true obstacle velocity (as
-        ``planner=neupan_gtvel`` in IR-SIM); False: single-frame points only.
+        ``planner=neupan_gtvel`` in IR-SIM); False: single-frame points only. With
+        ``multiframe``: hand them to perception in place of its estimates (the oracle
+        ``planner=mfneupan_gtvel``); False: estimated from the points (``planner=mfneupan``).
       remat: recompute each step in the backward pass (``jax.checkpoint``) instead of storing
         its intermediates: memory per episode stays at one step's.
       truncation: ``k > 0``: truncated backpropagation through time, the carried simulator and
@@ -350,33 +402,63 @@ def rollout(
       stop_on_collision: once the clearance is below 0 the robot stands still for the rest of
         the episode (IR-SIM's ``stop`` collision mode), so a collision costs the remaining
         progress instead of driving on through the obstacle.
+      multiframe: run MfNeuPAN (perception, prediction and the multi-frame set in the loop,
+        module docstring) with these settings; ``None``: the single-frame planner.
     """
     from mujoco import mjx
 
     cfg = env.cfg
     if abs(planner_cfg.step_time - cfg.dt) > 1e-9:
         raise ValueError(f"planner step_time {planner_cfg.step_time} != scene dt {cfg.dt}")
+    if multiframe is not None:
+        multiframe.validate(planner_cfg, cfg.dt)
     m = env.model
     start = jnp.asarray(cfg.start, jnp.float32)
     goal = jnp.asarray(cfg.goal, jnp.float32)
     data = mjx.make_data(m).replace(qpos=start)
     pstate = planner_lib.init_state(planner_cfg, path, start)
     collided = jnp.zeros((), bool)
+    if multiframe is None:
+        mf_carry = ()
+    else:
+        mf_carry = (perception_lib.init_state(multiframe.perception),
+                    jax.random.PRNGKey(multiframe.seed))
 
     def body(carry, t):
         if truncation > 0:
             cut = (t % truncation) == 0
             carry = jax.tree.map(lambda a: jnp.where(cut, jax.lax.stop_gradient(a), a), carry)
-        data, pstate, collided = carry
+        data, pstate, collided, mf_carry = carry
         pose = data.qpos[:3]
         centres = obstacle_positions(scene, t, cfg.dt)
         data = _place(env, data, centres)
-        points, hit, obstacle = lidar_scan(env, data, jax.lax.stop_gradient(pose))
+        if multiframe is None:
+            points, hit, obstacle = lidar_scan(env, data, jax.lax.stop_gradient(pose))
+        else:
+            sensor = _sensor_pose(multiframe.perception, jax.lax.stop_gradient(pose))
+            points, hit, obstacle = lidar_scan(env, data, sensor)
         vel = jnp.where((obstacle >= 0)[:, None], scene.obstacle_vel[jnp.maximum(obstacle, 0)], 0.0)
-        out = planner_lib.step(
-            params, planner_cfg, pstate, pose, jax.lax.stop_gradient(points), hit,
-            vel if planner_velocities else None,
-        )
+        if multiframe is None:
+            out = planner_lib.step(
+                params, planner_cfg, pstate, pose, jax.lax.stop_gradient(points), hit,
+                vel if planner_velocities else None,
+            )
+            vel_sq, vel_n = jnp.zeros((), points.dtype), jnp.zeros((), jnp.int32)
+        else:
+            cloud = jnp.where(hit[:, None], (points - sensor[None, :2]) @ rotation(sensor[2]), 0.0)
+            per_state, key = mf_carry
+            out, per_state, key, _, per = multiframe_lib.mf_planner_step(
+                params, planner_cfg, multiframe.perception, multiframe.prediction,
+                multiframe.multiframe, per_state, pstate, key, jax.lax.stop_gradient(cloud),
+                hit, pose, vel if planner_velocities else None,
+            )
+            mf_carry = (per_state, key)
+            # evaluation only: each perceived point's estimate against its beam's true velocity
+            src = jnp.maximum(per.source_index, 0)
+            on_obstacle = per.mask & (per.source_index >= 0) & (obstacle[src] >= 0)
+            err = jnp.sum((per.velocities - vel[src]) ** 2, -1)
+            vel_sq = jnp.sum(jnp.where(on_obstacle, err, 0.0))
+            vel_n = jnp.sum(on_obstacle).astype(jnp.int32)
         action = out.action
         if stop_on_collision:
             action = jnp.where(collided, jnp.zeros_like(action), action)
@@ -394,11 +476,13 @@ def rollout(
             dist_to_goal=jnp.linalg.norm(nxt[:2] - goal),
             arrived=out.arrived,
             num_points=jnp.sum(hit).astype(jnp.int32),
+            velocity_sq_error=jax.lax.stop_gradient(vel_sq),
+            velocity_count=vel_n,
         )
-        return (data, out.state, collided | (clr < 0)), rec
+        return (data, out.state, collided | (clr < 0), mf_carry), rec
 
     step_fn = jax.checkpoint(body) if remat else body
-    _, rec = jax.lax.scan(step_fn, (data, pstate, collided), jnp.arange(cfg.steps))
+    _, rec = jax.lax.scan(step_fn, (data, pstate, collided, mf_carry), jnp.arange(cfg.steps))
     return rec
 
 
@@ -438,14 +522,17 @@ def episode_metrics(rec: Rollout, cfg: MjxSceneConfig) -> dict:
     ``success``: the planner reported arrival before any collision; ``collision``: the
     clearance went below 0 before arrival; ``time_s``: time of arrival (``nan`` if none);
     ``min_clearance_m`` over the episode; ``path_m``: length driven until arrival, collision or
-    the end of the episode.
+    the end of the episode; ``velocity_rmse``: RMS error of perception's point velocities against
+    the true ones over the episode (m/s; ``nan`` without multi-frame perception).
     """
     clr = np.asarray(rec.clearance, np.float64)
     arrived = np.asarray(rec.arrived)
     poses = np.asarray(rec.poses, np.float64)
+    vel_sq = np.asarray(rec.velocity_sq_error, np.float64)
+    vel_n = np.asarray(rec.velocity_count).sum(-1)
     squeeze = clr.ndim == 1
     if squeeze:
-        clr, arrived, poses = clr[None], arrived[None], poses[None]
+        clr, arrived, poses, vel_sq, vel_n = clr[None], arrived[None], poses[None], vel_sq[None], vel_n[None]
     B, S = clr.shape
     col = clr < 0
     first_col = np.where(col.any(1), col.argmax(1), S)  # step whose motion made contact
@@ -461,5 +548,7 @@ def episode_metrics(rec: Rollout, cfg: MjxSceneConfig) -> dict:
         "time_s": np.where(first_arr < S, first_arr * cfg.dt, np.nan),
         "min_clearance_m": np.min(np.where(np.isfinite(clr), clr, np.inf), axis=1),
         "path_m": np.sum(np.where(steps < end[:, None], seg, 0.0), axis=1),
+        "velocity_rmse": np.sqrt(np.sum(vel_sq, 1) / np.where(vel_n > 0, vel_n, 1))
+        + np.where(vel_n > 0, 0.0, np.nan),
     }
     return {k: v[0] for k, v in out.items()} if squeeze else out
