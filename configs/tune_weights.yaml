@@ -23,6 +23,8 @@ scene:                     # mfneupan_jax.sim.mjx_env.MjxSceneConfig
   speed_max: 1.0
   static_fraction: 0.25
   robot_speed: ${planner.ref_speed}
+  turn_rate: 0.0           # course changes per second of each mover (0: constant velocity)
+  turn_angle: 1.5707963    # largest turn of one change (rad)
 loss:                      # mfneupan_jax.sim.mjx_env.LossConfig
   progress_weight: 1.0
   collision_weight: 10.0

@@ -118,6 +118,36 @@ def test_random_scenes_cross_the_route_and_keep_the_start_clear():
     assert np.all(np.linalg.norm(pos, axis=-1)[active] > clear)
 
 
+def test_turning_movers_change_course_and_move_by_their_velocities():
+    base = M.MjxSceneConfig(num_obstacles=6, steps=50)
+    cfg = M.MjxSceneConfig(num_obstacles=6, steps=50, turn_rate=2.0, turn_angle=1.0)
+    key = jax.random.PRNGKey(5)
+    s0, s = M.random_scenes(key, base, 32, ROBOT), M.random_scenes(key, cfg, 32, ROBOT)
+    np.testing.assert_array_equal(np.asarray(s.obstacle_pos), np.asarray(s0.obstacle_pos))
+    vel = np.asarray(s.obstacle_vel)
+    assert vel.shape == (32, 50, 6, 2)
+    np.testing.assert_allclose(vel[:, 0], np.asarray(s0.obstacle_vel), atol=1e-6)  # until a turn
+    speed = np.linalg.norm(vel, axis=-1)
+    static = np.linalg.norm(np.asarray(s0.obstacle_vel), axis=-1) == 0
+    assert np.all(speed[np.broadcast_to(static[:, None], speed.shape)] == 0)
+    moving = np.broadcast_to(~static[:, None], speed.shape)
+    assert np.all((speed[moving] > cfg.speed_min - 1e-5) & (speed[moving] < cfg.speed_max + 1e-5))
+    heading = np.arctan2(vel[..., 1], vel[..., 0])
+    dh = np.abs(np.angle(np.exp(1j * np.diff(heading, axis=1))))
+    changed = (dh > 1e-5)[~static[:, None].repeat(49, 1)]
+    assert changed.mean() == pytest.approx(cfg.turn_rate * cfg.dt, abs=0.03)  # 0.2 per step
+    assert dh[np.broadcast_to(~static[:, None], dh.shape)].max() <= cfg.turn_angle + 1e-4
+    one = jax.tree.map(lambda a: a[0], s)
+    for t in (0, 1, 17, 49, 50, 53):  # positions integrate the per-step velocities
+        got = np.asarray(M.obstacle_positions(one, t, cfg.dt))
+        want = np.asarray(one.obstacle_pos) + cfg.dt * (vel[0, :t].sum(0) + max(t - 50, 0) * vel[0, -1])
+        act = np.asarray(one.active)
+        np.testing.assert_allclose(got[act], want[act], atol=1e-4)
+        np.testing.assert_allclose(M.obstacle_velocities(one, t), vel[0, min(t, 49)])
+    with pytest.raises(ValueError, match="turn_rate"):
+        M.MjxSceneConfig(turn_rate=-1.0)
+
+
 def test_episode_metrics_hand_case():
     cfg = M.MjxSceneConfig(steps=4, dt=0.1)
     poses = jnp.array([[[1.0, 0, 0], [2.0, 0, 0], [3.0, 0, 0], [4.0, 0, 0]],

@@ -13,8 +13,11 @@ Model (:func:`build_model`, MJCF built from :class:`MjxSceneConfig`)
   contact solver, whose ``while_loop`` reverse mode cannot differentiate.
 * Obstacles: ``n`` mocap bodies, each a vertical capsule of radius ``obstacle_radius`` (MJX's
   ray caster ignores cylinders; a capsule has the same circle at mid-height). Obstacle ``i`` is
-  at ``c_i(t) = c_i + t dt v_i`` (constant velocity; ``active_i`` False parks it far away).
-* Lidar: ``lidar_beams`` rays from the sensor (robot origin, height ``lidar_height``) spread
+  at ``c_i(t) = c_i + t dt v_i`` (constant velocity), or, with per-step velocities ``v_i(k)``,
+  at ``c_i + dt sum_{k < t} v_i(k)`` (movers that turn, ``turn_rate``); ``active_i`` False parks
+  it far away.
+* Lidar: ``lidar_beams`` rays from the sensor (robot origin, or the perception config's mount
+  for MfNeuPAN; height ``lidar_height``) spread
   evenly over ``lidar_angle_range`` about the heading, cast with ``mjx.ray`` against the
   obstacles (the robot's own body excluded). A beam returns ``p = o + r (cos a, sin a)`` when it
   hits within ``lidar_range_max``.
@@ -85,6 +88,7 @@ __all__ = [
     "random_scenes",
     "lidar_scan",
     "obstacle_positions",
+    "obstacle_velocities",
     "clearance",
     "rollout",
     "episode_loss",
@@ -109,6 +113,10 @@ class MjxSceneConfig:
       speed_min, speed_max: range of the movers' speeds (m/s) in :func:`random_scenes`.
       static_fraction: expected share of obstacles that stand still on the route.
       robot_speed: the robot speed (m/s) :func:`random_scenes` times the crossings for.
+      turn_rate: expected velocity changes per second of each mover (0: constant velocities).
+        At each change the mover turns by ``U(-turn_angle, turn_angle)`` and draws a new speed
+        from ``U(speed_min, speed_max)``, as IR-SIM's RVO movers change course abruptly.
+      turn_angle: largest turn of one change (rad).
     """
 
     num_obstacles: int = 6
@@ -124,6 +132,8 @@ class MjxSceneConfig:
     speed_max: float = 1.0
     static_fraction: float = 0.25
     robot_speed: float = 4.0
+    turn_rate: float = 0.0
+    turn_angle: float = math.pi / 2
 
     def __post_init__(self):
         if self.num_obstacles < 1 or self.lidar_beams < 1 or self.steps < 1:
@@ -136,6 +146,10 @@ class MjxSceneConfig:
             raise ValueError(f"lidar_angle_range must lie in (0, 2 pi], got {self.lidar_angle_range}")
         if not 0 <= self.speed_min <= self.speed_max:
             raise ValueError("need 0 <= speed_min <= speed_max")
+        if not (self.turn_rate >= 0 and self.turn_rate * self.dt <= 1):
+            raise ValueError(f"turn_rate must lie in [0, 1 / dt], got {self.turn_rate}")
+        if not 0 <= self.turn_angle <= math.pi:
+            raise ValueError(f"turn_angle must lie in [0, pi], got {self.turn_angle}")
         if not 0 <= self.static_fraction <= 1:
             raise ValueError(f"static_fraction must lie in [0, 1], got {self.static_fraction}")
 
@@ -161,7 +175,8 @@ class Scene(NamedTuple):
 
     Attributes:
       obstacle_pos: ``(n, 2)`` obstacle centres at ``t = 0`` (world, m).
-      obstacle_vel: ``(n, 2)`` constant obstacle velocities (m/s).
+      obstacle_vel: ``(n, 2)`` constant obstacle velocities, or ``(S, n, 2)``, the velocity of
+        each during each step (m/s).
       active: ``(n,)`` bool; inactive obstacles are parked far away.
     """
 
@@ -263,7 +278,10 @@ def random_scenes(key: jax.Array, cfg: MjxSceneConfig, batch: int, robot: Robot)
     ``y ~ U(-1, 1)`` m; otherwise it moves at ``s ~ U(speed_min, speed_max)`` along ``phi`` and
     passes ``(x_c, 0)`` at ``t_c = (x_c / robot_speed) U(0.8, 1.5)``, so it meets a robot that
     follows the route at about ``robot_speed``. Obstacles that would start within
-    ``circumradius + radius + 0.5`` m of the start are inactive.
+    ``circumradius + radius + 0.5`` m of the start are inactive. With ``turn_rate > 0`` the
+    velocities are per step (``(batch, steps, n, 2)``): from ``t = 1`` each mover changes course
+    at random steps (probability ``turn_rate dt`` each), so it meets the route only roughly as
+    planned. The draws of the constant-velocity scenes are the same either way.
     """
     n = cfg.num_obstacles
     k = jax.random.split(key, 6)
@@ -280,16 +298,51 @@ def random_scenes(key: jax.Array, cfg: MjxSceneConfig, batch: int, robot: Robot)
     pos = cross - vel * tc[..., None]
     clear = robot.circumradius + cfg.obstacle_radius + 0.5
     active = jnp.linalg.norm(pos, axis=-1) > clear
+    if cfg.turn_rate > 0:
+        vel = _turning_velocities(jax.random.fold_in(key, 7), cfg, phi, speed, static)
     return Scene(obstacle_pos=pos.astype(jnp.float32), obstacle_vel=vel.astype(jnp.float32),
                  active=active)
+
+
+def _turning_velocities(key, cfg: MjxSceneConfig, phi, speed, static):
+    """``(batch, steps, n, 2)`` velocities: course changes at random steps (random_scenes)."""
+    k = jax.random.split(key, 3)
+    shape = (cfg.steps,) + phi.shape  # (S, batch, n)
+    turn = jax.random.uniform(k[0], shape) < cfg.turn_rate * cfg.dt
+    turn = turn.at[0].set(False)  # step 0 moves at the drawn velocity
+    dphi = jax.random.uniform(k[1], shape, minval=-cfg.turn_angle, maxval=cfg.turn_angle)
+    new_speed = jax.random.uniform(k[2], shape, minval=cfg.speed_min, maxval=cfg.speed_max)
+    heading = phi[None] + jnp.cumsum(jnp.where(turn, dphi, 0.0), 0)
+    # the speed of the latest change (or the first speed before any)
+    last = jnp.where(turn, jnp.arange(cfg.steps)[:, None, None], -1)
+    last = jax.lax.cummax(last, axis=0)
+    s = jnp.where(last >= 0, jnp.take_along_axis(new_speed, jnp.maximum(last, 0), 0), speed[None])
+    s = jnp.where(static[None], 0.0, s)
+    vel = s[..., None] * jnp.stack([jnp.cos(heading), jnp.sin(heading)], -1)
+    return jnp.moveaxis(vel, 0, 1)
 
 
 def obstacle_positions(scene: Scene, t, dt: float):
     """``(n, 2)`` obstacle centres at step ``t`` (inactive ones parked far away, apart)."""
     n = scene.obstacle_pos.shape[0]
     parked = jnp.stack([jnp.full((n,), _PARKED), _PARKED + 3.0 * jnp.arange(n)], -1)
-    return jnp.where(scene.active[:, None], scene.obstacle_pos + t * dt * scene.obstacle_vel,
+    if scene.obstacle_vel.ndim == 3:  # per-step velocities: the displacement of steps < t
+        vel = scene.obstacle_vel
+        done = (jnp.arange(vel.shape[0]) < t)[:, None, None]
+        moved = dt * jnp.sum(jnp.where(done, vel, 0.0), 0)
+        moved = moved + dt * jnp.maximum(t - vel.shape[0], 0) * vel[-1]  # past the end: the last
+    else:
+        moved = t * dt * scene.obstacle_vel
+    return jnp.where(scene.active[:, None], scene.obstacle_pos + moved,
                      parked.astype(scene.obstacle_pos.dtype))
+
+
+def obstacle_velocities(scene: Scene, t):
+    """``(n, 2)`` obstacle velocities during step ``t``."""
+    vel = scene.obstacle_vel
+    if vel.ndim == 3:
+        return vel[jnp.clip(t, 0, vel.shape[0] - 1)]
+    return vel
 
 
 def _mjx_numerics():
@@ -437,7 +490,8 @@ def rollout(
         else:
             sensor = _sensor_pose(multiframe.perception, jax.lax.stop_gradient(pose))
             points, hit, obstacle = lidar_scan(env, data, sensor)
-        vel = jnp.where((obstacle >= 0)[:, None], scene.obstacle_vel[jnp.maximum(obstacle, 0)], 0.0)
+        vel_t = obstacle_velocities(scene, t)
+        vel = jnp.where((obstacle >= 0)[:, None], vel_t[jnp.maximum(obstacle, 0)], 0.0)
         if multiframe is None:
             out = planner_lib.step(
                 params, planner_cfg, pstate, pose, jax.lax.stop_gradient(points), hit,
