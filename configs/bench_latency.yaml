@@ -15,5 +15,6 @@ batch_repeats: 10    # timed calls per throughput batch size
 mjx_batches: [1, 16]  # batched MJX closed-loop rollouts (mfneupan_jax.sim.mjx_env); [] skips them
 mjx_steps: 50         # control steps per rollout
 mjx_repeats: 3        # timed rollouts per batch size
+mjx_planners: [neupan, mfneupan]  # single frame; MfNeuPAN with perception in the loop
 time_perception: true  # also time perception + prediction (scan and 3-D cloud)
 train_dune: true     # also train DUNE with train/dune and report time and accuracy

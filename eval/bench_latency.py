@@ -16,7 +16,8 @@ an explicit environment setting wins):
   compile_s          jit lowering + compilation of the planner step
   throughput         vmapped steps per second at each batch size
   mjx_rollout        batched MJX closed-loop rollouts (lidar + planner step + ``mjx.step``, the
-                     tuner's inner loop) at each of ``mjx_batches``: scene-steps per second
+                     tuner's inner loop) at each of ``mjx_batches``, for each of ``mjx_planners``
+                     (``neupan``; ``mfneupan``: perception in the loop): scene-steps per second
   dune_train         training time and validation accuracy of DUNE with configs/train/dune.yaml
   perception_ms / perception_3d_ms   per-frame perception + prediction (100-beam scan / 3-D cloud)
 """
@@ -209,25 +210,41 @@ def bench_throughput(planner: planner_lib.Planner, num_points: int, batches, rep
     return rows
 
 
-def bench_mjx(planner: planner_lib.Planner, batches, steps: int, repeats: int) -> list:
-    """Batched MJX closed-loop rollouts (lidar, planner step, ``mjx.step``): scene-steps per second."""
+def bench_mjx(planner: planner_lib.Planner, batches, steps: int, repeats: int,
+              planners=("neupan",)) -> list:
+    """Batched MJX closed-loop rollouts (lidar, planner step, ``mjx.step``): scene-steps per second.
+
+    ``planners``: ``neupan`` (the single-frame planner on the lidar points) and/or ``mfneupan``
+    (the same planner behind MfNeuPAN's perception, prediction and multi-frame set, with the
+    default perception/prediction/multi-frame configs).
+    """
+    from mfneupan_jax.multiframe import MfNeuPAN  # noqa: PLC0415
     from mfneupan_jax.sim import mjx_env  # noqa: PLC0415
+
+    unknown = sorted(set(planners) - {"neupan", "mfneupan"})
+    if unknown:
+        raise ValueError(f"mjx_planners: unknown {unknown}; choose from neupan, mfneupan")
 
     scene_cfg = mjx_env.MjxSceneConfig(steps=steps, dt=planner.cfg.step_time,
                                        robot_speed=planner.cfg.ref_speed)
     env = mjx_env.make_env(scene_cfg, planner.robot)
     path = planner_lib.make_path(planner.cfg, np.array([[0.0, 0, 0], [scene_cfg.route_length, 0, 0]]))
-    run = jax.jit(jax.vmap(lambda s: mjx_env.rollout(planner.params, planner.cfg, env, s, path).poses))
     rows = []
-    for b in tqdm(batches, desc="MJX rollouts", leave=False):
-        scenes = mjx_env.random_scenes(jax.random.PRNGKey(b), scene_cfg, int(b), planner.robot)
-        t0 = time.perf_counter()
-        jax.block_until_ready(run(scenes))
-        compile_s = time.perf_counter() - t0
-        t = _time(lambda: run(scenes), max(1, repeats), 0)  # noqa: B023
-        rows.append({"batch": int(b), "steps": steps, "rollout_ms_median": t["median"],
-                     "scene_steps_per_s": float(b * steps / (t["median"] * 1e-3)),
-                     "first_call_s": compile_s})
+    for name in planners:
+        spec = mjx_env.MultiFrameSpec.of(MfNeuPAN(planner)) if name == "mfneupan" else None
+        run = jax.jit(jax.vmap(lambda s: mjx_env.rollout(  # noqa: B023
+            planner.params, planner.cfg, env, s, path, planner_velocities=spec is None,
+            multiframe=spec).poses))  # the tuner's defaults
+        for b in tqdm(batches, desc=f"MJX rollouts ({name})", leave=False):
+            scenes = mjx_env.random_scenes(jax.random.PRNGKey(b), scene_cfg, int(b), planner.robot)
+            t0 = time.perf_counter()
+            jax.block_until_ready(run(scenes))
+            compile_s = time.perf_counter() - t0
+            t = _time(lambda: run(scenes), max(1, repeats), 0)  # noqa: B023
+            rows.append({"planner": name, "batch": int(b), "steps": steps,
+                         "rollout_ms_median": t["median"],
+                         "scene_steps_per_s": float(b * steps / (t["median"] * 1e-3)),
+                         "first_call_s": compile_s})
     return rows
 
 
@@ -272,7 +289,8 @@ def _table(res: dict) -> str:
     for t in res["throughput"]:
         lines.append(f"{'throughput batch ' + str(t['batch']):36s} {t['steps_per_s']:10.0f} steps/s")
     for t in res.get("mjx_rollout") or []:
-        lines.append(f"{'MJX rollouts batch ' + str(t['batch']):36s} {t['scene_steps_per_s']:10.0f} scene-steps/s")
+        lines.append(f"{'MJX ' + t['planner'] + ' batch ' + str(t['batch']):36s} "
+                     f"{t['scene_steps_per_s']:10.0f} scene-steps/s")
     if res.get("dune_train"):
         d = res["dune_train"]
         lines.append(
@@ -293,7 +311,8 @@ def main(cfg: DictConfig) -> dict:
     if raw["time_perception"]:
         res.update(bench_perception(raw))
     res["throughput"] = bench_throughput(planner, raw["num_points"], raw["batches"], raw["batch_repeats"])
-    res["mjx_rollout"] = bench_mjx(planner, raw["mjx_batches"], raw["mjx_steps"], raw["mjx_repeats"])
+    res["mjx_rollout"] = bench_mjx(planner, raw["mjx_batches"], raw["mjx_steps"], raw["mjx_repeats"],
+                                   tuple(raw["mjx_planners"]))
     res["dune_train"] = bench_dune_train(raw) if raw["train_dune"] else None
     res["settings"] = {
         "num_points": raw["num_points"], "repeats": raw["repeats"], "warmup": raw["warmup"],

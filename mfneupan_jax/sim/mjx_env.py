@@ -485,11 +485,9 @@ def rollout(
         pose = data.qpos[:3]
         centres = obstacle_positions(scene, t, cfg.dt)
         data = _place(env, data, centres)
-        if multiframe is None:
-            points, hit, obstacle = lidar_scan(env, data, jax.lax.stop_gradient(pose))
-        else:
-            sensor = _sensor_pose(multiframe.perception, jax.lax.stop_gradient(pose))
-            points, hit, obstacle = lidar_scan(env, data, sensor)
+        sensor = jax.lax.stop_gradient(
+            pose if multiframe is None else _sensor_pose(multiframe.perception, pose))
+        points, hit, obstacle = lidar_scan(env, data, sensor)
         vel_t = obstacle_velocities(scene, t)
         vel = jnp.where((obstacle >= 0)[:, None], vel_t[jnp.maximum(obstacle, 0)], 0.0)
         if multiframe is None:
