@@ -25,9 +25,12 @@ points first (nearest first), then the history and virtual candidates nearest th
 
 The planner receives zero point velocities (the motion is in the virtual points) unless
 ``planner_velocities`` is set; then current and history points carry their estimated velocity
-(the planner moves them by ``t dt v`` at step ``t``), virtual points zero. :func:`perceive_predict` is the pure perception + prediction +
-assembly step; :class:`MfNeuPAN` runs it and the planner step in one jitted call from raw points
-only -- the simulator's true velocities never enter it, except through the explicit
+(the planner moves them by ``t dt v`` at step ``t``), virtual points zero.
+
+:func:`perceive_predict` is the pure perception + prediction + assembly step;
+:func:`mf_planner_step` adds the planner step (pure; the MJX rollouts of
+:mod:`mfneupan_jax.sim.mjx_env` call it too); :class:`MfNeuPAN` runs that in one jitted call from
+raw points only -- the simulator's true velocities never enter it, except through the explicit
 ``true_velocities`` argument of the oracle ablation (``planner=mfneupan_gtvel``, evaluation only).
 """
 
