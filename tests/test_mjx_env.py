@@ -318,14 +318,17 @@ def test_tune_weights_entry_point_writes_results(tmp_path):
     assert "held-out scenes" in res.stdout
     assert out["settings"]["planner_velocities"] is True  # single frame: true velocities by default
     assert out["settings"]["multiframe_perception"] is False
-    # MfNeuPAN with perception in the loop: velocities estimated from the points
-    mf = subprocess.run(cmd[:-1] + ["planner=mfneupan", "tune.iterations=1", f"hydra.run.dir={tmp_path}/mf"],
+    # MfNeuPAN with perception in the loop: velocities estimated from the points; jax.grad
+    # through the loop (perception is behind stop_gradient, its while_loops never see a tangent)
+    mf = subprocess.run(cmd[:-1] + ["planner=mfneupan", "tune.iterations=1", "tune.gradient=pathwise",
+                                    f"hydra.run.dir={tmp_path}/mf"],
                         cwd=tmp_path, env=env, capture_output=True, text=True)
     assert mf.returncode == 0, mf.stderr[-3000:]
     out = json.loads((tmp_path / "mf" / "tune_weights.json").read_text())
     assert out["settings"]["multiframe_perception"] is True
     assert out["settings"]["planner_velocities"] is False
     assert out["held_out_before"]["mean_velocity_rmse"] >= 0
+    assert all(np.isfinite(h[f"grad_log_{n}"]) for h in out["history"] for n in ("rho_1", "eta"))
     assert "velocity RMSE" in mf.stdout
     bad = subprocess.run(cmd[:2] + ["tune.names=[rho1]", f"hydra.run.dir={tmp_path}/b"],
                          cwd=tmp_path, env=env, capture_output=True, text=True)
