@@ -96,6 +96,23 @@ on stalled steps and down otherwise, capped at ``(stall_time + stall_relax_time)
   uses ``d_max' = d_max + r (min(stall_d_max, d_max) - d_max)`` and ``q_s' = q_s (1 + r
   (stall_q_gain - 1))``; the hinge on ``d >= d_min`` still keeps the robot off obstacles. Progress
   lowers ``stall`` again, so the full margin comes back gradually.
+* Break (``stall_break_time > 0``, acts through the guard; on in ``planner=mfneupan_static``):
+  in a static scene neither of the above always helps. NRMP can keep the robot where every move
+  loses clearance below the relaxed ``d_max``, and the guard, asked to keep ``guard_threshold``,
+  picks the safe candidate ending nearest the reference, which is standing still when every safe
+  candidate that moves backs away. Nothing in the scene will change that. So when ``stall`` has
+  stayed at its cap for ``stall_break_time`` seconds with no valid point faster than
+  ``stall_break_static_speed`` within ``stall_break_radius`` of the robot, the guard executes,
+  for ``stall_break_steps`` steps, its candidate with the largest look-ahead score among those
+  that keep ``guard_threshold`` and move (``v != 0``; reversing no faster than
+  ``max_reverse_speed``: the robot cannot see behind, and its memory of what it saw there lasts
+  only the history). Ranking them by the end nearest the reference instead, as the guard does,
+  collided in 2 of 30 non_obs episodes. Then NRMP plans again from the new pose, and another
+  break follows if the robot stays stuck. A fast point near (a mover: waiting may help there, and
+  backing away blind is how movers hit the robot) ends a break or prevents one. Without a safe
+  candidate that moves, the guard's usual choice stands. The break needs a memory of what is
+  behind longer than the stall: ``planner=mfneupan_static`` keeps a 3 s history (README, "Static
+  worlds").
 
 Detour (the route itself passes through an obstacle, e.g. the corridor's baffles). Lateral offsets
 ``j detour_step``, ``|j detour_step| <= detour_max_offset``, of the whole reference (along the
@@ -210,6 +227,11 @@ class PlannerConfig:
         these three from its perception config.)
       guard_unseen_trigger: also trigger the guard when the executed plan reverses (``v < 0`` at
         some step) into space with a negative unseen margin.
+      stall_break_time: seconds at the stall counter's cap before a stall break (0 disables it;
+        needs the guard); see "Stall policy".
+      stall_break_steps: steps a stall break lasts.
+      stall_break_radius, stall_break_static_speed: a valid point faster than the speed (m/s)
+        within the radius (m) of the robot prevents or ends a break.
       heading_sensitivity: also pass NRMP ``lam_th = d(estimate)/d(th)`` (when its problem has
         that field), so the obstacle rows see that turning moves the robot's edges; without it an
         obstacle within the span of the flat front is a local minimum (see module docstring).
@@ -271,6 +293,10 @@ class PlannerConfig:
     guard_unseen_fov_range: float = 10.0
     guard_unseen_sensor: tuple[float, float, float] = (0.0, 0.0, 0.0)
     guard_unseen_trigger: bool = False
+    stall_break_time: float = 0.0
+    stall_break_steps: int = 10
+    stall_break_radius: float = 5.0
+    stall_break_static_speed: float = 0.3
 
     def __post_init__(self):
         if self.receding < 1 or self.step_time <= 0:
@@ -317,6 +343,11 @@ class PlannerConfig:
             raise ValueError("guard_unseen_speed > 0 acts through the guard: set guard_horizon > 0")
         if self.guard_unseen_fov_half_angle <= 0 or self.guard_unseen_fov_range <= 0:
             raise ValueError("guard_unseen_fov_half_angle and guard_unseen_fov_range must be > 0")
+        if self.stall_break_time < 0 or self.stall_break_steps < 1 or self.stall_break_radius < 0:
+            raise ValueError("stall_break_time, stall_break_radius must be >= 0 and "
+                             "stall_break_steps >= 1")
+        if self.stall_break_time > 0 and not self.guard_horizon:
+            raise ValueError("stall_break_time > 0 acts through the guard: set guard_horizon > 0")
         if len(self.guard_unseen_sensor) != 3:
             raise ValueError("guard_unseen_sensor must be (x, y, yaw)")
         self.nrmp_config  # validates the solver options
@@ -388,6 +419,8 @@ class PlannerState(NamedTuple):
     offset_hold: jax.Array
     seen_poses: jax.Array
     seen_valid: jax.Array
+    stuck: jax.Array
+    break_left: jax.Array
 
 
 class PlannerStats(NamedTuple):
@@ -404,6 +437,7 @@ class PlannerStats(NamedTuple):
     offset: jax.Array  # lateral offset of the reference (detour), m
     d_max: jax.Array  # safety margin d_max used by NRMP this step (relaxed while stalled)
     escape: jax.Array  # bool, the NRMP action was replaced by an escape / guard candidate
+    stall_break: jax.Array  # bool, a stall break runs this step ("Stall policy")
     progress: jax.Array  # arc length along the route
     remaining: jax.Array  # remaining arc length
     dist_to_end: jax.Array  # distance to the route end
@@ -496,6 +530,8 @@ def init_state(cfg: PlannerConfig, path: path_lib.RefPath, pose, velocity=None) 
         offset_hold=jnp.zeros((), dtype),
         seen_poses=jnp.zeros((cfg.guard_unseen_frames, 3), dtype),
         seen_valid=jnp.zeros((cfg.guard_unseen_frames,), bool),
+        stuck=jnp.zeros((), jnp.int32),
+        break_left=jnp.zeros((), jnp.int32),
     )
 
 
@@ -918,6 +954,7 @@ def step(
     )
     thr = cfg.collision_threshold
     u_next, s_next = sol.u, s_opt
+    stuck, break_left, breaking = state.stuck, state.break_left, jnp.zeros((), bool)
     if cfg.guard_horizon > 0:
         # Guard ("Stop / escape policy"): the executed plan checked over the next guard_horizon
         # steps against the points moved by t dt v; a plan that comes closer than
@@ -927,6 +964,20 @@ def step(
         s_plan = rollout(pose, u_plan, dt)
         plan_clear = _lookahead_clearance(cfg, dune, s_plan[None], world, step_valid)[0]
         danger = (min_distance < thr) | (plan_clear < cfg.guard_threshold)
+        if cfg.stall_break_time > 0:
+            # Stall break ("Stall policy"): stalled at the counter's cap for stall_break_time
+            # with no moving point near, a static scene will not change by itself: for
+            # stall_break_steps steps the guard executes its safest candidate that moves.
+            near = jnp.sum((pts - pose[None, :2]) ** 2, axis=-1) <= cfg.stall_break_radius ** 2
+            fast = jnp.sum(vel ** 2, axis=-1) > cfg.stall_break_static_speed ** 2
+            calm = ~jnp.any(d_valid & near & fast)
+            stuck = jnp.where((stall >= cap) & (state.break_left == 0), state.stuck + 1, 0)
+            start = (stuck >= max(1, round(cfg.stall_break_time / dt))) & calm & ~is_arrived
+            breaking = ((state.break_left > 0) | start) & calm & ~is_arrived
+            break_left = jnp.where(start, cfg.stall_break_steps, state.break_left)
+            break_left = jnp.where(breaking, break_left - 1, 0).astype(jnp.int32)
+            stuck = jnp.where(start, 0, stuck).astype(jnp.int32)
+            danger = danger | breaking
         unseen = cfg.guard_unseen_speed > 0
         if unseen and cfg.guard_unseen_trigger:
             plan_unseen = _unseen_margin(cfg, dune, s_plan[None], seen_poses, seen_valid)[0]
@@ -948,6 +999,13 @@ def step(
             margin = (_unseen_margin(cfg, dune, traj, seen_poses, seen_valid) if unseen
                       else None)
             choice = _guard_choice(cfg, clear, gap, margin)
+            if cfg.stall_break_time > 0:
+                # (moving, and reversing no faster than NRMP may: a break backs away blind)
+                moves = (cands[:, 0] != 0.0) & (cands[:, 0] >= -cfg.max_reverse_speed)
+                moves = jnp.concatenate([jnp.zeros((1,), bool), moves])
+                eligible = moves & (clear >= cfg.guard_threshold)
+                pick = jnp.argmax(jnp.where(eligible, clear, -jnp.inf))
+                choice = jnp.where(breaking & jnp.any(eligible), pick, choice)
             chosen = u_all[choice]
             stop = (choice > 0) & jnp.all(chosen[0] == 0.0)
             return chosen[0], choice > 0, stop, chosen, traj[choice]
@@ -1001,6 +1059,8 @@ def step(
         offset_hold=offset_hold,
         seen_poses=seen_poses,
         seen_valid=seen_valid,
+        stuck=stuck,
+        break_left=break_left,
     )
     stats = PlannerStats(
         nrmp=sol.stats,
@@ -1014,6 +1074,7 @@ def step(
         offset=offset,
         d_max=jnp.asarray(d_max, dtype),
         escape=escaped,
+        stall_break=breaking,
         progress=ref.progress,
         remaining=ref.remaining,
         dist_to_end=ref.dist_to_end,

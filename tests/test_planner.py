@@ -347,6 +347,78 @@ def test_fully_blocked_route_relaxes_margin_but_stays_clear(dune):
     assert int(out.stats.stall) > 0
 
 
+_GUARD = dict(guard_horizon=10, guard_speeds=(-1.0, -0.6, 0.0, 0.5, 1.0, 2.0), guard_turns=7)
+
+
+def _baffle_run(dune, cfg, mover=None, steps=800):
+    """The baffle of the test above on a longer route (end at x = 20 m). ``mover``: optional
+    ``(points, velocity)`` handed to the planner as moving points (not integrated: only what
+    the planner is told matters). Returns (arrived, pose, true clearances, actions, breaks)."""
+    baffle = np.concatenate([_segment([6.0, -4.0], [6.0, 1.0]), _segment([7.0, -4.0], [7.0, 1.0]),
+                             _segment([6.0, 1.0], [7.0, 1.0])])
+    walls = np.concatenate([_segment([-2.0, 4.0], [22.0, 4.0]),
+                            _segment([-2.0, -4.0], [22.0, -4.0])])
+    points = np.concatenate([baffle, walls])
+    vel = np.zeros_like(points)
+    if mover is not None:
+        points = np.concatenate([points, mover[0]])
+        vel = np.concatenate([vel, np.tile(mover[1], (len(mover[0]), 1))])
+    planner = pl.Planner(cfg=cfg, dune=dune)
+    planner.set_path([[20.0, 0.0, 0.0]], pose=[0.0, 0.0, 0.0])
+    pose, clear, actions, breaks = np.zeros(3), [], [], []
+    out = None
+    for _ in range(steps):
+        out = planner.step(pose, points, velocities=vel)
+        if bool(out.arrived):
+            break
+        a = np.asarray(out.action, np.float64)
+        actions.append(a)
+        breaks.append(bool(out.stats.stall_break))
+        pose = _euler(pose, a)
+        clear.append(_true_clearance(pose, np.concatenate([baffle, walls])))
+    return bool(out.arrived), pose, np.array(clear), np.array(actions), np.array(breaks)
+
+
+def test_stall_break_leaves_a_static_deadlock(dune):
+    """With the guard on, the robot parks in front of the baffle for good: NRMP will not turn
+    (every move loses clearance below the relaxed d_max) and the guard's safe candidate nearest
+    the reference is standing still. The stall break takes standing still out of the guard's
+    choice after 2 s at the stall cap: the robot backs off and turns, repeatedly, until NRMP finds
+    the gap, and arrives."""
+    arrived, pose, clear, _, breaks = _baffle_run(dune, pl.PlannerConfig(**_GUARD))
+    assert not arrived and pose[0] < 6.0 and not breaks.any()
+    cfg = pl.PlannerConfig(**_GUARD, stall_break_time=2.0)
+    arrived, pose, clear, actions, breaks = _baffle_run(dune, cfg)
+    assert arrived, pose
+    assert clear.min() > 0.0
+    assert breaks.sum() >= cfg.stall_break_steps
+    # during a break the robot moves, and never reverses faster than NRMP may
+    assert np.all(actions[breaks, 0] != 0.0)
+    assert actions[breaks, 0].min() >= -cfg.max_reverse_speed - 1e-6
+
+
+def test_stall_break_waits_while_a_mover_is_near(dune):
+    """A point moving at 0.5 m/s within stall_break_radius of the parked robot: no break (backing
+    away blind is how movers hit the robot); with a radius that excludes it, the break runs."""
+    disc = np.array([1.5, -2.5]) + 0.3 * np.stack(
+        [np.cos(np.linspace(0, 2 * np.pi, 12, endpoint=False)),
+         np.sin(np.linspace(0, 2 * np.pi, 12, endpoint=False))], 1)
+    mover = (disc, np.array([0.0, 0.5]))
+    cfg = pl.PlannerConfig(**_GUARD, stall_break_time=2.0)
+    _, pose, _, _, breaks = _baffle_run(dune, cfg, mover, steps=150)
+    assert not breaks.any() and pose[0] < 6.0
+    far = pl.PlannerConfig(**_GUARD, stall_break_time=2.0, stall_break_radius=1.0)
+    _, _, _, _, breaks = _baffle_run(dune, far, mover, steps=150)
+    assert breaks.any()
+
+
+def test_stall_break_config_errors():
+    with pytest.raises(ValueError, match="guard_horizon"):
+        pl.PlannerConfig(stall_break_time=2.0)
+    with pytest.raises(ValueError, match="stall_break_steps"):
+        pl.PlannerConfig(**_GUARD, stall_break_time=2.0, stall_break_steps=0)
+
+
 def test_speed_limit_ref_speed_margin(dune):
     """The planned and executed speed stay below ref_speed + ref_speed_margin (the -eta d reward
     alone made the robot race past movers at 6.7 m/s with ref_speed 4)."""

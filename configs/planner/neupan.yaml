@@ -59,6 +59,13 @@ guard_slack: 0.1
 guard_unseen_speed: 0.0
 guard_unseen_frames: 20
 guard_unseen_trigger: false
+# Stall break (planner.py "Stall policy"): stalled at the counter's cap for stall_break_time s
+# with no point faster than stall_break_static_speed within stall_break_radius, the guard
+# executes its safest moving candidate for stall_break_steps steps. 0 = off (needs the guard).
+stall_break_time: 0.0
+stall_break_steps: 10
+stall_break_radius: 5.0
+stall_break_static_speed: 0.3
 weights:
   q_s: 0.4
   p_u: 0.4
