@@ -553,6 +553,7 @@ class MfNeuPANController:
         vel, ids = _per_input(diag, pts.shape[0], pts)
         extra = {
             "stopped": bool(out.stopped),
+            "stall_break": bool(out.stats.stall_break),
             "min_distance": float(out.min_distance),
             "opt_states": np.asarray(out.opt_states),
             "ref_states": np.asarray(out.ref_states),

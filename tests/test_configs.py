@@ -1,5 +1,6 @@
 """Smoke tests over every hydra config group option, and the eval scripts' pure helpers."""
 
+import dataclasses
 import importlib.util
 import json
 import pathlib
@@ -33,6 +34,19 @@ def test_every_planner_option_builds_its_controller(planner):
     cfg = _compose("run_irsim", [f"planner={planner}"])
     ctrl = sim.make_controller(planner, cfg["planner"], cfg["robot"])
     assert hasattr(ctrl, "act") and hasattr(ctrl, "reset")
+
+
+def test_static_preset_is_mfneupan_with_the_stall_break():
+    base = _compose("run_irsim", ["planner=mfneupan"])
+    cfg = _compose("run_irsim", ["planner=mfneupan_static"])
+    static = sim.make_controller("mfneupan_static", cfg["planner"], cfg["robot"]).mf
+    default = sim.make_controller("mfneupan", base["planner"], base["robot"]).mf
+    assert default.planner.cfg.stall_break_time == 0.0
+    assert static.planner.cfg.stall_break_time == 2.0
+    assert static.perception_cfg.history_len == 30 and default.perception_cfg.history_len == 10
+    # nothing else differs
+    assert static.planner.cfg == dataclasses.replace(default.planner.cfg, stall_break_time=2.0)
+    assert static.perception_cfg == dataclasses.replace(default.perception_cfg, history_len=30)
 
 
 @pytest.mark.parametrize("planner", PLANNERS)

@@ -231,6 +231,7 @@ class PlannerController:
         )
         extra = {
             "stopped": bool(out.stopped),
+            "stall_break": bool(out.stats.stall_break),
             "min_distance": float(out.min_distance),
             "opt_states": np.asarray(out.opt_states),
             "ref_states": np.asarray(out.ref_states),
@@ -251,6 +252,8 @@ register_controller("neupan_gtvel", _neupan_gtvel_factory)
 # perception + prediction + planner from raw points (issue 3), imported on first use
 register_controller("mfneupan", "mfneupan_jax.multiframe:irsim_controller")
 register_controller("mfneupan_gtvel", "mfneupan_jax.multiframe:irsim_oracle_controller")
+# mfneupan for static scenes: the stall break and a 3 s history (planner/mfneupan_static.yaml)
+register_controller("mfneupan_static", "mfneupan_jax.multiframe:irsim_controller")
 
 
 # --------------------------------------------------------------------------------------------
@@ -677,6 +680,7 @@ def _run_loop(env, controller, seed, route, settings, on_step) -> dict[str, Any]
     success = False
     steps = 0
     stopped_steps = 0
+    break_steps = 0
     phantom_returns = 0
     ctrl_arrived = False
     vel_sq, vel_sq_moving, vel_n, vel_n_moving = 0.0, 0.0, 0, 0
@@ -704,6 +708,7 @@ def _run_loop(env, controller, seed, route, settings, on_step) -> dict[str, Any]
         ctrl_arrived = bool(res.arrived)
         extra = res.extra or {}
         stopped_steps += int(bool(extra.get("stopped", False)))
+        break_steps += int(bool(extra.get("stall_break", False)))
         est = extra.get("point_velocities")
         if est is not None:
             est = np.asarray(est, dtype=np.float64).reshape(-1, 2)
@@ -757,6 +762,7 @@ def _run_loop(env, controller, seed, route, settings, on_step) -> dict[str, Any]
         "final_distance_m": round(final_dist, 4),
         "controller_arrived": ctrl_arrived,
         "stopped_steps": int(stopped_steps),
+        "stall_break_steps": int(break_steps),
         "phantom_returns": int(phantom_returns),
         "step_ms_median": med,
         "step_ms_p95": p95,
