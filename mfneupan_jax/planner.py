@@ -98,9 +98,9 @@ on stalled steps and down otherwise, capped at ``(stall_time + stall_relax_time)
   lowers ``stall`` again, so the full margin comes back gradually.
 * Break (``stall_break_time > 0``, acts through the guard; on in ``planner=mfneupan_static``):
   in a static scene neither of the above always helps. NRMP can keep the robot where every move
-  loses clearance below the relaxed ``d_max``, and the guard, asked to keep ``guard_threshold``,
+  loses clearance below the relaxed ``d_max``; or the guard, asked to keep ``guard_threshold``,
   picks the safe candidate ending nearest the reference, which is standing still when every safe
-  candidate that moves backs away. Nothing in the scene will change that. So when ``stall`` has
+  candidate that moves backs away. Nothing in the scene will change either. So when ``stall`` has
   stayed at its cap for ``stall_break_time`` seconds with no valid point faster than
   ``stall_break_static_speed`` within ``stall_break_radius`` of the robot, the guard executes,
   for ``stall_break_steps`` steps, its candidate with the largest look-ahead score among those
