@@ -10,6 +10,7 @@
 #   + stall_break_time 2        29/0/1        0/1/0     1/0/0 each     88/9/3         164/36/0
 #   + perception.history_len 30 26/0/4        1/0/0
 #   mfneupan_static (both)      30/0/0        1/0/0     1/0/0 each     93/3/4         164/36/0
+# non_obs seeds 0-59: mfneupan 52/1/7, mfneupan_static 58/1/1 (p = 0.07; seed 36 lost, 7 gained).
 # Among movers the calm test (no point faster than 0.3 m/s within 5 m) cannot see movers out of
 # view; with the 1 s history the breaks there cost 3 dyna_obs episodes. Not the default: the
 # issue asks for a 10-frame history, and among movers neither part has a measured gain.
