@@ -358,7 +358,7 @@ def _baffle_run(dune, cfg, mover=None, steps=800):
                              _segment([6.0, 1.0], [7.0, 1.0])])
     walls = np.concatenate([_segment([-2.0, 4.0], [22.0, 4.0]),
                             _segment([-2.0, -4.0], [22.0, -4.0])])
-    points = np.concatenate([baffle, walls])
+    static = points = np.concatenate([baffle, walls])
     vel = np.zeros_like(points)
     if mover is not None:
         points = np.concatenate([points, mover[0]])
@@ -375,7 +375,7 @@ def _baffle_run(dune, cfg, mover=None, steps=800):
         actions.append(a)
         breaks.append(bool(out.stats.stall_break))
         pose = _euler(pose, a)
-        clear.append(_true_clearance(pose, np.concatenate([baffle, walls])))
+        clear.append(_true_clearance(pose, static))
     return bool(out.arrived), pose, np.array(clear), np.array(actions), np.array(breaks)
 
 
