@@ -3,7 +3,8 @@
 Notation
 --------
 World frame throughout. From one :func:`mfneupan_jax.perception.perceive` frame: current points
-``(M, 2)`` with velocities, history points ``(H M, 2)`` (advanced to the current time); from
+``(M, 2)`` with velocities, history points ``(H M, 2)`` (advanced to the current time), static
+memory points ``(S, 2)`` (perception step 11, when enabled); from
 :func:`mfneupan_jax.prediction.predict` on the ``S = max_sources`` moving current points nearest
 the robot: virtual points ``(S, N, 2)`` for steps ``j = 1..N``.
 
@@ -19,9 +20,9 @@ points first (nearest first), then the history and virtual candidates nearest th
     (``j > horizon`` is dropped); a current point that has virtual points (a prediction source)
     gets ``0``: it constrains the current pose (the planner's clearance check) and no future step,
     where its virtual points stand in for it. Static points, moving points without virtual points
-    and history points constrain every step.
+    and history (and memory) points constrain every step.
 
-* ``source``: 0 current, 1 history, 2 virtual.
+* ``source``: 0 current, 1 history, 2 virtual, 3 static memory.
 
 The planner receives zero point velocities (the motion is in the virtual points) unless
 ``planner_velocities`` is set; then current and history points carry their estimated velocity
@@ -77,7 +78,7 @@ class MultiFrameConfig:
 
     Attributes:
       mode: ``union`` or ``time_indexed`` (module docstring).
-      use_history: include the history frames.
+      use_history: include the history frames (and the static memory, when perception keeps one).
       max_sources: ``S``, moving points (nearest the robot) that get virtual points.
       max_points: ``P``, size of the set (nearest the robot); keep it ``<=`` the planner's
         ``dune_max_num`` so the planner does not decimate it.
@@ -117,7 +118,7 @@ class MultiFrameSet(NamedTuple):
     weights: jax.Array  # (P,)
     step_index: jax.Array  # (P,) int32, -1 every step, j only step j
     mask: jax.Array  # (P,) bool
-    source: jax.Array  # (P,) int32: 0 current, 1 history, 2 virtual
+    source: jax.Array  # (P,) int32: 0 current, 1 history, 2 virtual, 3 static memory
     num_candidates: jax.Array  # () int32 valid candidates before the nearest-P cap
 
 
@@ -153,6 +154,13 @@ def assemble(cfg: MultiFrameConfig, qcfg: PredictionConfig, per: PerceptionOutpu
         w.append(base_weight(per.history_velocities))
         sidx.append(jnp.full(per.history_mask.shape, -1, jnp.int32))
         src.append(jnp.ones(per.history_mask.shape, jnp.int32))
+    if cfg.use_history and per.memory_mask.shape[0] > 0:
+        pts.append(per.memory_points)
+        vel.append(jnp.zeros_like(per.memory_points))
+        msk.append(per.memory_mask)
+        w.append(jnp.ones(per.memory_mask.shape, jnp.float32))
+        sidx.append(jnp.full(per.memory_mask.shape, -1, jnp.int32))
+        src.append(jnp.full(per.memory_mask.shape, 3, jnp.int32))
     S, N = pred.mask.shape
     step = pred.step.reshape(S * N)
     vmask = pred.mask.reshape(S * N)
@@ -507,6 +515,8 @@ class MfNeuPAN:
             "multiframe_points": mf_np.points[mf_np.mask],
             "multiframe_source": mf_np.source[mf_np.mask],
             "multiframe_candidates": int(mf_np.num_candidates),
+            "n_history": int(per_np.history_mask.sum()),
+            "n_memory": int(per_np.memory_mask.sum()),
         }
         return out, diag
 

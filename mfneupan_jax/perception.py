@@ -10,7 +10,7 @@ position (float32 stays exact far from the world origin); everything returned is
 Shapes (all static, padded with boolean masks): raw input ``cloud: (N, 3)`` (3-D, sensor frame) or
 ``(N, 2)`` (a 2-D scan already converted to points, see :func:`scan_to_points`) with
 ``cloud_mask: (N,)``; ``M = max_points`` filtered points, ``C = max_clusters`` clusters,
-``K = max_tracks`` tracks, ``H = history_len`` past frames.
+``K = max_tracks`` tracks, ``H = history_len`` past frames, ``S = memory_len`` memory slots.
 
 Pipeline of :func:`perceive` (one frame)
 -----------------------------------------
@@ -63,6 +63,17 @@ Pipeline of :func:`perceive` (one frame)
     sensor's current field of view (``|bearing| <= fov_half_angle``, range ``<= fov_range``, from
     the sensor at the current pose) are dropped when ``prune_history_in_fov``: the current scan
     observes that region, so only obstacles that left the view are remembered.
+11. *Static-point memory* (``memory_len > 0``, off by default): the history forgets a point
+    ``H`` frames after it was last seen. When it drops a point whose track was confirmed and
+    slower than ``memory_max_speed`` when it was pushed, the point moves, at the position where
+    it was seen, into a memory of ``S`` world-frame slots, at most one per ``memory_cell`` grid
+    cell (a free slot, else the oldest). (Slow, not only zero-velocity: the centroid of a static
+    obstacle seen from a turning robot slides, and its estimate with it.) A memory point is
+    forgotten ``memory_time`` seconds after it was last seen, when it is farther than
+    ``memory_range`` from the robot, or when it is in the field of view (pruned like the
+    history). Faster and unconfirmed points never enter it: a mover that left the view is
+    somewhere else by now. It keeps what is behind the robot for longer than the history can (a
+    3 s history costs three times the points), so that backing away is less blind.
 
 All state is an explicit pytree (:class:`PerceptionState`); :func:`perceive` is pure, jit-able
 (``cfg`` static) and vmap-able over robots.
@@ -141,6 +152,12 @@ class PerceptionConfig:
       icp_velocity_noise: standard deviation of that measurement, m/s.
       icp_prior: weight (in points) pulling the registration toward the predicted motion,
         which fixes the unobservable direction along straight edges.
+      memory_len: ``S``, slots of the static-point memory (step 11; needs ``history_len >= 1``);
+        0 = off.
+      memory_time: a memory point is forgotten this many seconds after it was last seen.
+      memory_cell: grid cell (m) of the memory: at most one memory point per cell.
+      memory_range: memory points farther than this from the robot are forgotten, m.
+      memory_max_speed: only points of confirmed tracks slower than this enter the memory, m/s.
     """
 
     max_points: int = 128
@@ -177,6 +194,11 @@ class PerceptionConfig:
     icp_min_points: int = 3
     icp_velocity_noise: float = 0.3
     icp_prior: float = 1.0
+    memory_len: int = 0
+    memory_time: float = 20.0
+    memory_cell: float = 0.15
+    memory_range: float = 10.0
+    memory_max_speed: float = 0.3
 
     def __post_init__(self):
         for name in ("max_points", "max_clusters", "max_tracks", "min_pts"):
@@ -184,6 +206,15 @@ class PerceptionConfig:
                 raise ValueError(f"PerceptionConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.history_len < 0:
             raise ValueError(f"PerceptionConfig.history_len must be >= 0, got {self.history_len}")
+        if self.memory_len < 0:
+            raise ValueError(f"PerceptionConfig.memory_len must be >= 0, got {self.memory_len}")
+        if self.memory_len > 0:
+            if self.history_len < 1:
+                raise ValueError("PerceptionConfig.memory_len > 0 needs history_len >= 1: the "
+                                 "memory takes the static points the history ring drops")
+            for name in ("memory_time", "memory_cell", "memory_range", "memory_max_speed"):
+                if not getattr(self, name) > 0:
+                    raise ValueError(f"PerceptionConfig.{name} must be > 0, got {getattr(self, name)}")
         for name in ("dt", "voxel_size", "eps", "gate", "range_max", "measurement_noise"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PerceptionConfig.{name} must be > 0, got {getattr(self, name)}")
@@ -227,6 +258,10 @@ class PerceptionState(NamedTuple):
     history_points: jax.Array  # (H, M, 2) world frame, index 0 = previous frame
     history_velocities: jax.Array  # (H, M, 2)
     history_mask: jax.Array  # (H, M) bool
+    history_static: jax.Array  # (H, M) bool: memory candidate (confirmed track, slower than memory_max_speed)
+    memory_points: jax.Array  # (S, 2) world frame static-point memory
+    memory_mask: jax.Array  # (S,) bool
+    memory_age: jax.Array  # (S,) int32 frames since the point was last seen
     prev_track_id: jax.Array  # (M,) int32 track id of each point of the previous frame (-1 none)
     frame: jax.Array  # () int32 frames processed
 
@@ -256,6 +291,9 @@ class PerceptionOutput(NamedTuple):
     history_velocities: jax.Array  # (H*M, 2)
     history_mask: jax.Array  # (H*M,) bool
     history_age: jax.Array  # (H*M,) int32 frames ago (1..H)
+    memory_points: jax.Array  # (S, 2) world frame static-point memory (step 11)
+    memory_mask: jax.Array  # (S,) bool
+    memory_age: jax.Array  # (S,) int32 frames since last seen (> H, disjoint from the history)
     track_positions: jax.Array  # (K, 2) filtered positions
     track_velocities: jax.Array  # (K, 2) smoothed velocities (as reported: static/unconfirmed -> 0)
     track_alive: jax.Array  # (K,) bool
@@ -735,6 +773,53 @@ def _reported_velocity(cfg: PerceptionConfig, tracks: Tracks):
     return jnp.where(ok[:, None], v * scale[:, None], 0.0)
 
 
+def _in_view(cfg: PerceptionConfig, pose, points):
+    """``points (..., 2)`` world frame inside the sensor's field of view at ``pose``."""
+    th = pose[2] + cfg.sensor_yaw
+    s_pos = pose[:2] + _rot(pose[2]) @ jnp.asarray(cfg.sensor_offset[:2], jnp.float32)
+    rel = points - s_pos.reshape((1,) * (points.ndim - 1) + (2,))
+    fwd = rel[..., 0] * jnp.cos(th) + rel[..., 1] * jnp.sin(th)
+    dist = jnp.sqrt(jnp.sum(rel * rel, axis=-1))
+    # |bearing| <= half angle  <=>  cos(bearing) >= cos(half angle)
+    return (fwd >= math.cos(min(cfg.fov_half_angle, math.pi)) * dist) & (dist <= cfg.fov_range)
+
+
+def _prune_memory(cfg: PerceptionConfig, pose, mem_p, mem_m, mem_a):
+    """Step 11, first half: ages the memory one frame and forgets what step 11 says."""
+    mem_a = mem_a + 1
+    keep_frames = int(round(cfg.memory_time / cfg.dt))
+    near = jnp.sum((mem_p - pose[None, :2]) ** 2, axis=-1) <= cfg.memory_range ** 2
+    mem_m = mem_m & (mem_a <= keep_frames) & near
+    if cfg.prune_history_in_fov:
+        mem_m = mem_m & ~_in_view(cfg, pose, mem_p)
+    return mem_m, mem_a
+
+
+def _insert_memory(cfg: PerceptionConfig, pose, mem_p, mem_m, mem_a, cand, cand_m):
+    """Step 11, second half: inserts the static points the history ring drops.
+
+    ``cand (M, 2)``, ``cand_m (M,)``: that frame (``H`` frames old) where it was seen, pruned like
+    the history. A candidate is inserted unless a memory point or an earlier candidate lies in its
+    ``memory_cell`` grid cell; it takes a free slot, else the oldest one.
+    """
+    S, M = cfg.memory_len, cand.shape[0]
+    cand_m = cand_m & (jnp.sum((cand - pose[None, :2]) ** 2, axis=-1) <= cfg.memory_range ** 2)
+    cell = jnp.floor(cand / cfg.memory_cell).astype(jnp.int32)
+    mcell = jnp.floor(mem_p / cfg.memory_cell).astype(jnp.int32)
+    same_mem = jnp.all(cell[:, None, :] == mcell[None, :, :], axis=-1) & mem_m[None, :]
+    same_cand = jnp.all(cell[:, None, :] == cell[None, :, :], axis=-1) & cand_m[None, :]
+    earlier = jnp.arange(M)[None, :] < jnp.arange(M)[:, None]
+    new = cand_m & ~jnp.any(same_mem, axis=1) & ~jnp.any(same_cand & earlier, axis=1)
+    rank = jnp.cumsum(new.astype(jnp.int32)) - 1
+    # free slots first, then the oldest
+    order = jnp.argsort(jnp.where(mem_m, -mem_a, jnp.iinfo(jnp.int32).min))
+    dest = jnp.where(new & (rank < S), order[jnp.clip(rank, 0, S - 1)], S)
+    mem_p = mem_p.at[dest].set(cand, mode="drop")
+    mem_m = mem_m.at[dest].set(True, mode="drop")
+    mem_a = mem_a.at[dest].set(cfg.history_len, mode="drop")
+    return mem_p, mem_m, mem_a
+
+
 # ----------------------------------------------------------------------------- main step
 
 
@@ -747,6 +832,10 @@ def init_state(cfg: PerceptionConfig) -> PerceptionState:
         history_points=jnp.zeros((H, M, 2), jnp.float32),
         history_velocities=jnp.zeros((H, M, 2), jnp.float32),
         history_mask=jnp.zeros((H, M), bool),
+        history_static=jnp.zeros((H, M), bool),
+        memory_points=jnp.zeros((cfg.memory_len, 2), jnp.float32),
+        memory_mask=jnp.zeros((cfg.memory_len,), bool),
+        memory_age=jnp.zeros((cfg.memory_len,), jnp.int32),
         prev_track_id=jnp.full((M,), -1, jnp.int32),
         frame=jnp.int32(0),
     )
@@ -822,21 +911,28 @@ def perceive(cfg: PerceptionConfig, state: PerceptionState, cloud, cloud_mask, p
     hp = state.history_points + cfg.dt * state.history_velocities
     hm = state.history_mask
     if cfg.prune_history_in_fov and H > 0:
-        th = pose[2] + cfg.sensor_yaw
-        s_pos = pose[:2] + _rot(pose[2]) @ jnp.asarray(cfg.sensor_offset[:2], jnp.float32)
-        rel = hp - s_pos[None, None, :]
-        fwd = rel[..., 0] * jnp.cos(th) + rel[..., 1] * jnp.sin(th)
-        dist = jnp.sqrt(jnp.sum(rel * rel, axis=-1))
-        # |bearing| <= half angle  <=>  cos(bearing) >= cos(half angle)
-        seen = (fwd >= math.cos(min(cfg.fov_half_angle, math.pi)) * dist) & (dist <= cfg.fov_range)
-        hm = hm & ~seen
-    hv = state.history_velocities
+        hm = hm & ~_in_view(cfg, pose, hp)
+    hv, hs = state.history_velocities, state.history_static
+    confirmed = has & (tracks.hits[jnp.maximum(slot, 0)] >= cfg.min_hits)
+    slow_pt = msk & confirmed & (jnp.sum(vel * vel, axis=-1) < cfg.memory_max_speed ** 2)
+    # memory: the output holds what was in it (aged, pruned); the new state also gets the frame
+    # the ring drops now, which this frame's history output still reports
+    mem_p, mem_m, mem_a = state.memory_points, state.memory_mask, state.memory_age
+    new_mem = (mem_p, mem_m, mem_a)
+    if cfg.memory_len > 0:
+        mem_m, mem_a = _prune_memory(cfg, pose, mem_p, mem_m, mem_a)
+        seen_at = hp[-1] - (H * cfg.dt) * hv[-1]  # where it was seen, not where its velocity took it
+        cand_m = hm[-1] & hs[-1]
+        if cfg.prune_history_in_fov:
+            cand_m = cand_m & ~_in_view(cfg, pose, seen_at)
+        new_mem = _insert_memory(cfg, pose, mem_p, mem_m, mem_a, seen_at, cand_m)
     if H > 0:
         new_hp = jnp.concatenate([world[None], hp[:-1]], axis=0)
         new_hv = jnp.concatenate([vel[None], hv[:-1]], axis=0)
         new_hm = jnp.concatenate([msk[None], hm[:-1]], axis=0)
+        new_hs = jnp.concatenate([slow_pt[None], hs[:-1]], axis=0)
     else:
-        new_hp, new_hv, new_hm = hp, hv, hm
+        new_hp, new_hv, new_hm, new_hs = hp, hv, hm, hs
     age = jnp.broadcast_to(jnp.arange(1, H + 1, dtype=jnp.int32)[:, None], (H, M))
 
     new_state = PerceptionState(
@@ -845,6 +941,10 @@ def perceive(cfg: PerceptionConfig, state: PerceptionState, cloud, cloud_mask, p
         history_points=new_hp,
         history_velocities=new_hv,
         history_mask=new_hm,
+        history_static=new_hs,
+        memory_points=new_mem[0],
+        memory_mask=new_mem[1],
+        memory_age=new_mem[2],
         prev_track_id=point_id.astype(jnp.int32),
         frame=state.frame + 1,
     )
@@ -867,6 +967,9 @@ def perceive(cfg: PerceptionConfig, state: PerceptionState, cloud, cloud_mask, p
         history_velocities=hv.reshape(H * M, 2),
         history_mask=hm.reshape(H * M),
         history_age=age.reshape(H * M),
+        memory_points=mem_p,
+        memory_mask=mem_m,
+        memory_age=mem_a,
         track_positions=tracks.x[:, :2],
         track_velocities=v_track,
         track_alive=tracks.alive,

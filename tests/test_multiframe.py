@@ -127,6 +127,27 @@ def test_prediction_none_gives_no_virtual_points():
     assert not np.any(mf.source[mf.mask] == 2)
 
 
+def test_static_memory_points_join_the_set_as_source_3():
+    pcfg = P.PerceptionConfig(history_len=2, memory_len=32)
+    qcfg, mcfg = Q.PredictionConfig(mode="none"), MF.MultiFrameConfig(max_points=400)
+    rng = np.random.default_rng(3)
+    box = _blob([3.0, 0.0], rng)
+    state, key = P.init_state(pcfg), jax.random.PRNGKey(0)
+    for _ in range(4):
+        state, key, mf, per, pred = _pp(pcfg, qcfg, mcfg, state, key, *_pad(box), jnp.zeros(3))
+    for _ in range(3):  # turned away: history, then memory
+        state, key, mf, per, pred = _pp(pcfg, qcfg, mcfg, state, key, *_pad(np.zeros((0, 2))),
+                                        jnp.array([0.0, 0.0, np.pi]))
+    mf, per = jax.tree.map(np.asarray, (mf, per))
+    mem = mf.mask & (mf.source == 3)
+    assert mem.sum() == per.memory_mask.sum() > 0 and not np.any(mf.mask & (mf.source != 3))
+    assert np.all(mf.velocities[mem] == 0.0) and np.all(mf.weights[mem] == 1.0)
+    assert np.all(mf.step_index[mem] == -1)
+    assert np.all(np.linalg.norm(mf.points[mem] - [3.0, 0.0], axis=1) < 0.35)
+    off = MF.MultiFrameConfig(max_points=400, use_history=False)
+    assert not np.any(np.asarray(MF.assemble(off, qcfg, per, pred, jnp.zeros(3)).mask))
+
+
 def test_no_recompile_and_vmap():
     pcfg, qcfg, mcfg = P.PerceptionConfig(), Q.PredictionConfig(), MF.MultiFrameConfig()
     f = jax.jit(MF.perceive_predict, static_argnums=(0, 1, 2))

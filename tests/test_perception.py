@@ -1,5 +1,7 @@
 """Perception: DBSCAN vs scikit-learn, one hand-checked Kalman step, tracking, bad input, batching."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -184,6 +186,88 @@ def test_history_keeps_points_that_left_the_field_of_view():
     assert np.asarray(out.history_mask).sum() == n_seen
     state, out = _perceive(cfg, state, empty, em, jnp.array([0.0, 0.0, np.pi]))
     assert not np.asarray(out.history_mask).any()
+
+
+def _memory(out):
+    out = jax.tree.map(np.asarray, out)
+    return out.memory_points[out.memory_mask], out.memory_age[out.memory_mask]
+
+
+def test_static_memory_outlives_the_history_and_forgets():
+    H = 5
+    cfg = P.PerceptionConfig(history_len=H, memory_len=64, memory_time=2.0, memory_cell=0.15)
+    rng = np.random.default_rng(5)
+    box = _blob([3.0, 0.5], rng, n=16)  # the same points every frame: a static obstacle
+    state = P.init_state(cfg)
+    for k in range(8):
+        mover = _blob([2.0 + 0.1 * k, -2.0], rng)  # 1 m/s along x
+        cloud, m = _pad(np.concatenate([box, mover]))
+        state, out = _perceive(cfg, state, cloud, m, jnp.zeros(3))
+    o = jax.tree.map(np.asarray, out)
+    on_box = np.linalg.norm(o.points - [3.0, 0.5], axis=1) < 0.5
+    moving = o.mask & ~on_box
+    assert np.all(o.velocities[o.mask & on_box] == 0.0)
+    assert np.all(np.linalg.norm(o.velocities[moving], axis=1) > 0.3)
+    last = o.points[o.mask & on_box]
+    cells = {tuple(c) for c in np.floor(last / cfg.memory_cell).astype(int)}
+    empty, em = _pad(np.zeros((0, 2)))
+    behind = jnp.array([0.0, 0.0, np.pi])
+    for age in range(1, H + 1):  # the history holds the last frame; the memory is still empty
+        state, out = _perceive(cfg, state, empty, em, behind)
+        assert np.asarray(out.history_mask).sum() == int(o.mask.sum())
+        assert _memory(out)[0].shape[0] == 0
+    state, out = _perceive(cfg, state, empty, em, behind)  # age H + 1: out of the history ...
+    assert not np.asarray(out.history_mask).any()
+    mem, mem_age = _memory(out)  # ... into the memory: the static points only, one per cell
+    assert mem.shape[0] == len(cells)
+    assert {tuple(c) for c in np.floor(mem / cfg.memory_cell).astype(int)} == cells
+    assert np.all(np.min(np.linalg.norm(mem[:, None] - last[None], axis=2), axis=1) < 1e-5)
+    assert np.all(mem_age == H + 1)
+    snapshot = state
+    for _ in range(int(round(cfg.memory_time / cfg.dt)) - H - 1):  # kept memory_time ...
+        state, out = _perceive(cfg, state, empty, em, behind)
+    assert _memory(out)[0].shape[0] == len(cells) and np.all(_memory(out)[1] == 20)
+    state, out = _perceive(cfg, state, empty, em, behind)  # ... after the last sighting
+    assert _memory(out)[0].shape[0] == 0
+    # seen again with nothing there: pruned like the history; far from the robot: forgotten
+    assert _memory(_perceive(cfg, snapshot, empty, em, jnp.zeros(3))[1])[0].shape[0] == 0
+    far = jnp.array([20.0, 0.0, np.pi])
+    assert _memory(_perceive(cfg, snapshot, empty, em, far)[1])[0].shape[0] == 0
+    # without the memory the history forgets at age H + 1 all the same
+    cfg0 = dataclasses.replace(cfg, memory_len=0)
+    assert P.init_state(cfg0).memory_points.shape == (0, 2)
+
+
+def test_static_memory_full_replaces_the_oldest():
+    cfg = P.PerceptionConfig(history_len=1, memory_len=6, memory_cell=0.2, smooth_sigma=0.0)
+    wall_a = np.stack([np.full(10, 3.0), np.linspace(-1.0, 1.0, 10)], 1)  # 10 cells
+    wall_b = wall_a + [0.0, 5.0]  # seen facing +y: world x in [-6, -4], y = 3
+    empty, em = _pad(np.zeros((0, 2)))
+    state = P.init_state(cfg)
+    for _ in range(4):
+        state, _ = _perceive(cfg, state, *_pad(wall_a), jnp.zeros(3))
+    state, _ = _perceive(cfg, state, empty, em, jnp.array([0.0, 0.0, np.pi]))
+    state, out = _perceive(cfg, state, empty, em, jnp.array([0.0, 0.0, np.pi]))
+    mem, age = _memory(out)
+    assert mem.shape[0] == 6 and np.all(np.abs(mem[:, 0] - 3.0) < 0.05)  # full
+    for _ in range(4):
+        state, _ = _perceive(cfg, state, *_pad(wall_b), jnp.array([0.0, 0.0, np.pi / 2]))
+    state, _ = _perceive(cfg, state, empty, em, jnp.array([0.0, 0.0, -np.pi / 2]))
+    state, out = _perceive(cfg, state, empty, em, jnp.array([0.0, 0.0, -np.pi / 2]))
+    mem, age = _memory(out)
+    assert mem.shape[0] == 6 and np.all(np.abs(mem[:, 1] - 3.0) < 0.05)  # the newer replaced them
+    assert np.all((mem[:, 0] > -6.1) & (mem[:, 0] < -3.9))
+    assert np.all(age == 2)
+
+
+def test_static_memory_config_errors():
+    with pytest.raises(ValueError, match="history_len"):
+        P.PerceptionConfig(memory_len=8, history_len=0)
+    for key in ("memory_time", "memory_cell", "memory_range"):
+        with pytest.raises(ValueError, match=key):
+            P.PerceptionConfig(memory_len=8, **{key: 0.0})
+    with pytest.raises(ValueError, match="memory_len"):
+        P.PerceptionConfig(memory_len=-1)
 
 
 def test_moving_history_points_are_advanced():
