@@ -65,15 +65,14 @@ Pipeline of :func:`perceive` (one frame)
     observes that region, so only obstacles that left the view are remembered.
 11. *Static-point memory* (``memory_len > 0``, off by default): the history forgets a point
     ``H`` frames after it was last seen. When it drops a point whose track was confirmed and
-    slower than ``memory_max_speed`` when it was pushed, the point moves, at the position where
-    it was seen, into a memory of ``S`` world-frame slots, at most one per ``memory_cell`` grid
-    cell (a free slot, else the oldest). (Slow, not only zero-velocity: the centroid of a static
-    obstacle seen from a turning robot slides, and its estimate with it.) A memory point is
-    forgotten ``memory_time`` seconds after it was last seen, when it is farther than
-    ``memory_range`` from the robot, or when it is in the field of view (pruned like the
-    history). Faster and unconfirmed points never enter it: a mover that left the view is
-    somewhere else by now. It keeps what is behind the robot for longer than the history can (a
-    3 s history costs three times the points), so that backing away is less blind.
+    slower than ``memory_max_speed`` when it was pushed (by default the points reported static,
+    at zero velocity), the point moves, at the position where it was seen, into a memory of
+    ``S`` world-frame slots, at most one per ``memory_cell`` grid cell (a free slot, else the
+    oldest). A memory point is forgotten ``memory_time`` seconds after it was last seen, when it
+    is farther than ``memory_range`` from the robot, or when it is in the field of view (pruned
+    like the history). Faster and unconfirmed points never enter it: a mover that left the view
+    is somewhere else by now. It keeps what is behind the robot for longer than the history can
+    (a 3 s history costs three times the points), so that backing away is less blind.
 
 All state is an explicit pytree (:class:`PerceptionState`); :func:`perceive` is pure, jit-able
 (``cfg`` static) and vmap-able over robots.
@@ -198,7 +197,7 @@ class PerceptionConfig:
     memory_time: float = 20.0
     memory_cell: float = 0.15
     memory_range: float = 10.0
-    memory_max_speed: float = 0.3
+    memory_max_speed: float = 0.1
 
     def __post_init__(self):
         for name in ("max_points", "max_clusters", "max_tracks", "min_pts"):
@@ -258,7 +257,7 @@ class PerceptionState(NamedTuple):
     history_points: jax.Array  # (H, M, 2) world frame, index 0 = previous frame
     history_velocities: jax.Array  # (H, M, 2)
     history_mask: jax.Array  # (H, M) bool
-    history_static: jax.Array  # (H, M) bool: memory candidate (confirmed track, slower than memory_max_speed)
+    history_static: jax.Array  # (H, M) bool: a memory candidate when it leaves the ring (step 11)
     memory_points: jax.Array  # (S, 2) world frame static-point memory
     memory_mask: jax.Array  # (S,) bool
     memory_age: jax.Array  # (S,) int32 frames since the point was last seen
@@ -785,7 +784,7 @@ def _in_view(cfg: PerceptionConfig, pose, points):
 
 
 def _prune_memory(cfg: PerceptionConfig, pose, mem_p, mem_m, mem_a):
-    """Step 11, first half: ages the memory one frame and forgets what step 11 says."""
+    """Step 11, first half: ages the memory one frame; drops expired, distant and in-view points."""
     mem_a = mem_a + 1
     keep_frames = int(round(cfg.memory_time / cfg.dt))
     near = jnp.sum((mem_p - pose[None, :2]) ** 2, axis=-1) <= cfg.memory_range ** 2

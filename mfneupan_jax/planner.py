@@ -111,8 +111,8 @@ on stalled steps and down otherwise, capped at ``(stall_time + stall_relax_time)
   break follows if the robot stays stuck. A fast point near (a mover: waiting may help there, and
   backing away blind is how movers hit the robot) ends a break or prevents one. Without a safe
   candidate that moves, the guard's usual choice stands. The break needs a memory of what is
-  behind longer than the stall: ``planner=mfneupan_static`` keeps a 3 s history (README, "Static
-  worlds").
+  behind longer than the stall: ``planner=mfneupan_static`` keeps a 3 s history and the
+  static-point memory (:mod:`mfneupan_jax.perception`, step 11; README, "Static worlds").
 
 Detour (the route itself passes through an obstacle, e.g. the corridor's baffles). Lateral offsets
 ``j detour_step``, ``|j detour_step| <= detour_max_offset``, of the whole reference (along the

@@ -44,9 +44,11 @@ def test_static_preset_is_mfneupan_with_the_stall_break():
     assert default.planner.cfg.stall_break_time == 0.0
     assert static.planner.cfg.stall_break_time == 2.0
     assert static.perception_cfg.history_len == 30 and default.perception_cfg.history_len == 10
+    assert static.perception_cfg.memory_len == 256 and default.perception_cfg.memory_len == 0
     # nothing else differs
     assert static.planner.cfg == dataclasses.replace(default.planner.cfg, stall_break_time=2.0)
-    assert static.perception_cfg == dataclasses.replace(default.perception_cfg, history_len=30)
+    assert static.perception_cfg == dataclasses.replace(default.perception_cfg, history_len=30,
+                                                        memory_len=256)
 
 
 @pytest.mark.parametrize("planner", PLANNERS)

@@ -238,6 +238,28 @@ def test_static_memory_outlives_the_history_and_forgets():
     assert P.init_state(cfg0).memory_points.shape == (0, 2)
 
 
+def test_static_memory_takes_slow_tracks_only_when_asked_where_they_were_seen():
+    H = 3
+    rng = np.random.default_rng(6)
+    shape = _blob([0.0, 0.0], rng, n=16)
+    empty, em = _pad(np.zeros((0, 2)))
+    for max_speed, expect in ((0.1, False), (0.5, True)):
+        cfg = P.PerceptionConfig(history_len=H, memory_len=64, memory_max_speed=max_speed)
+        state = P.init_state(cfg)
+        for k in range(30):  # 0.25 m/s along y: reported as moving, slower than 0.5 m/s
+            state, out = _perceive(cfg, state, *_pad(shape + [3.0, 0.025 * k]), jnp.zeros(3))
+        o = jax.tree.map(np.asarray, out)
+        speed = np.linalg.norm(o.velocities[o.mask], axis=1)
+        assert np.all((speed > 0.15) & (speed < 0.35))
+        last = o.points[o.mask]
+        for _ in range(H + 1):
+            state, out = _perceive(cfg, state, empty, em, jnp.array([0.0, 0.0, np.pi]))
+        mem, _ = _memory(out)
+        assert (mem.shape[0] > 0) == expect
+        if expect:  # where it was seen, not where its velocity took it since
+            assert np.all(np.min(np.linalg.norm(mem[:, None] - last[None], axis=2), axis=1) < 1e-4)
+
+
 def test_static_memory_full_replaces_the_oldest():
     cfg = P.PerceptionConfig(history_len=1, memory_len=6, memory_cell=0.2, smooth_sigma=0.0)
     wall_a = np.stack([np.full(10, 3.0), np.linspace(-1.0, 1.0, 10)], 1)  # 10 cells

@@ -38,4 +38,4 @@ memory_len: 0             # static-point memory slots (perception step 11); 0 = 
 memory_time: 20.0         # s a memory point is kept after it was last seen
 memory_cell: 0.15         # at most one memory point per grid cell (m)
 memory_range: 10.0        # memory points farther from the robot are forgotten (m)
-memory_max_speed: 0.3     # only confirmed tracks slower than this (m/s) enter the memory
+memory_max_speed: 0.1     # only confirmed tracks slower than this (m/s) enter it: the static ones
