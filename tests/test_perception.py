@@ -233,9 +233,14 @@ def test_static_memory_outlives_the_history_and_forgets():
     assert _memory(_perceive(cfg, snapshot, empty, em, jnp.zeros(3))[1])[0].shape[0] == 0
     far = jnp.array([20.0, 0.0, np.pi])
     assert _memory(_perceive(cfg, snapshot, empty, em, far)[1])[0].shape[0] == 0
-    # without the memory the history forgets at age H + 1 all the same
+    # without the memory the same frames leave nothing at age H + 1
     cfg0 = dataclasses.replace(cfg, memory_len=0)
-    assert P.init_state(cfg0).memory_points.shape == (0, 2)
+    state0 = P.init_state(cfg0)
+    for _ in range(8):
+        state0, _ = _perceive(cfg0, state0, *_pad(box), jnp.zeros(3))
+    for _ in range(H + 1):
+        state0, out0 = _perceive(cfg0, state0, empty, em, behind)
+    assert not np.asarray(out0.history_mask).any() and out0.memory_points.shape == (0, 2)
 
 
 def test_static_memory_takes_slow_tracks_only_when_asked_where_they_were_seen():
@@ -261,24 +266,27 @@ def test_static_memory_takes_slow_tracks_only_when_asked_where_they_were_seen():
 
 
 def test_static_memory_full_replaces_the_oldest():
-    cfg = P.PerceptionConfig(history_len=1, memory_len=6, memory_cell=0.2, smooth_sigma=0.0)
-    wall_a = np.stack([np.full(10, 3.0), np.linspace(-1.0, 1.0, 10)], 1)  # 10 cells
-    wall_b = wall_a + [0.0, 5.0]  # seen facing +y: world x in [-6, -4], y = 3
+    # a 90-degree view, so that one heading (+y) sees neither wall
+    cfg = P.PerceptionConfig(history_len=1, memory_len=6, memory_cell=0.2, smooth_sigma=0.0,
+                             fov_half_angle=np.pi / 4)
+    wall = np.stack([np.full(10, 3.0), np.linspace(-1.0, 1.0, 10)], 1)  # 10 cells, 3 m ahead
     empty, em = _pad(np.zeros((0, 2)))
+    heading = lambda th: jnp.array([0.0, 0.0, th])  # noqa: E731
     state = P.init_state(cfg)
-    for _ in range(4):
-        state, _ = _perceive(cfg, state, *_pad(wall_a), jnp.zeros(3))
-    state, _ = _perceive(cfg, state, empty, em, jnp.array([0.0, 0.0, np.pi]))
-    state, out = _perceive(cfg, state, empty, em, jnp.array([0.0, 0.0, np.pi]))
+    for _ in range(4):  # wall A at x = 3
+        state, _ = _perceive(cfg, state, *_pad(wall), heading(0.0))
+    for _ in range(2):
+        state, out = _perceive(cfg, state, empty, em, heading(np.pi / 2))
     mem, age = _memory(out)
-    assert mem.shape[0] == 6 and np.all(np.abs(mem[:, 0] - 3.0) < 0.05)  # full
-    for _ in range(4):
-        state, _ = _perceive(cfg, state, *_pad(wall_b), jnp.array([0.0, 0.0, np.pi / 2]))
-    state, _ = _perceive(cfg, state, empty, em, jnp.array([0.0, 0.0, -np.pi / 2]))
-    state, out = _perceive(cfg, state, empty, em, jnp.array([0.0, 0.0, -np.pi / 2]))
+    assert mem.shape[0] == 6 and np.all(np.abs(mem[:, 0] - 3.0) < 0.05)  # full of wall A
+    for _ in range(4):  # wall B at x = -3; wall A, behind, stays in the memory
+        state, out = _perceive(cfg, state, *_pad(wall), heading(np.pi))
     mem, age = _memory(out)
-    assert mem.shape[0] == 6 and np.all(np.abs(mem[:, 1] - 3.0) < 0.05)  # the newer replaced them
-    assert np.all((mem[:, 0] > -6.1) & (mem[:, 0] < -3.9))
+    assert mem.shape[0] == 6 and np.all(np.abs(mem[:, 0] - 3.0) < 0.05) and np.all(age == 6)
+    for _ in range(2):
+        state, out = _perceive(cfg, state, empty, em, heading(np.pi / 2))
+    mem, age = _memory(out)
+    assert mem.shape[0] == 6 and np.all(np.abs(mem[:, 0] + 3.0) < 0.05)  # the newer replaced them
     assert np.all(age == 2)
 
 
