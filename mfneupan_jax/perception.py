@@ -257,7 +257,7 @@ class PerceptionState(NamedTuple):
     history_points: jax.Array  # (H, M, 2) world frame, index 0 = previous frame
     history_velocities: jax.Array  # (H, M, 2)
     history_mask: jax.Array  # (H, M) bool
-    history_static: jax.Array  # (H, M) bool: a memory candidate when it leaves the ring (step 11)
+    history_static: jax.Array  # (H, M) bool, a memory candidate when it leaves the ring (step 11); (0, M) without the memory
     memory_points: jax.Array  # (S, 2) world frame static-point memory
     memory_mask: jax.Array  # (S,) bool
     memory_age: jax.Array  # (S,) int32 frames since the point was last seen
@@ -831,7 +831,7 @@ def init_state(cfg: PerceptionConfig) -> PerceptionState:
         history_points=jnp.zeros((H, M, 2), jnp.float32),
         history_velocities=jnp.zeros((H, M, 2), jnp.float32),
         history_mask=jnp.zeros((H, M), bool),
-        history_static=jnp.zeros((H, M), bool),
+        history_static=jnp.zeros((H if cfg.memory_len > 0 else 0, M), bool),
         memory_points=jnp.zeros((cfg.memory_len, 2), jnp.float32),
         memory_mask=jnp.zeros((cfg.memory_len,), bool),
         memory_age=jnp.zeros((cfg.memory_len,), jnp.int32),
@@ -912,13 +912,14 @@ def perceive(cfg: PerceptionConfig, state: PerceptionState, cloud, cloud_mask, p
     if cfg.prune_history_in_fov and H > 0:
         hm = hm & ~_in_view(cfg, pose, hp)
     hv, hs = state.history_velocities, state.history_static
-    confirmed = has & (tracks.hits[jnp.maximum(slot, 0)] >= cfg.min_hits)
-    slow_pt = msk & confirmed & (jnp.sum(vel * vel, axis=-1) < cfg.memory_max_speed ** 2)
     # memory: the output holds what was in it (aged, pruned); the new state also gets the frame
     # the ring drops now, which this frame's history output still reports
     mem_p, mem_m, mem_a = state.memory_points, state.memory_mask, state.memory_age
-    new_mem = (mem_p, mem_m, mem_a)
-    if cfg.memory_len > 0:
+    new_mem, new_hs = (mem_p, mem_m, mem_a), hs
+    if cfg.memory_len > 0:  # (then H >= 1)
+        confirmed = has & (tracks.hits[jnp.maximum(slot, 0)] >= cfg.min_hits)
+        slow_pt = msk & confirmed & (jnp.sum(vel * vel, axis=-1) < cfg.memory_max_speed ** 2)
+        new_hs = jnp.concatenate([slow_pt[None], hs[:-1]], axis=0)
         mem_m, mem_a = _prune_memory(cfg, pose, mem_p, mem_m, mem_a)
         seen_at = hp[-1] - (H * cfg.dt) * hv[-1]  # where it was seen, not where its velocity took it
         cand_m = hm[-1] & hs[-1]
@@ -929,9 +930,8 @@ def perceive(cfg: PerceptionConfig, state: PerceptionState, cloud, cloud_mask, p
         new_hp = jnp.concatenate([world[None], hp[:-1]], axis=0)
         new_hv = jnp.concatenate([vel[None], hv[:-1]], axis=0)
         new_hm = jnp.concatenate([msk[None], hm[:-1]], axis=0)
-        new_hs = jnp.concatenate([slow_pt[None], hs[:-1]], axis=0)
     else:
-        new_hp, new_hv, new_hm, new_hs = hp, hv, hm, hs
+        new_hp, new_hv, new_hm = hp, hv, hm
     age = jnp.broadcast_to(jnp.arange(1, H + 1, dtype=jnp.int32)[:, None], (H, M))
 
     new_state = PerceptionState(

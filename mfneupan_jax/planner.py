@@ -107,10 +107,10 @@ on stalled steps and down otherwise, capped at ``(stall_time + stall_relax_time)
   that keep ``guard_threshold`` and move (``v != 0``; reversing no faster than
   ``max_reverse_speed``: the robot cannot see behind, and its memory of what it saw there lasts
   only the history). Ranking them by the end nearest the reference instead, as the guard does,
-  collided in 2 of 30 non_obs episodes (with the 10-frame history). Then NRMP plans again from the new pose, and another
-  break follows if the robot stays stuck. A fast point near (a mover: waiting may help there, and
-  backing away blind is how movers hit the robot) ends a break or prevents one. Without a safe
-  candidate that moves, the guard's usual choice stands. The break needs a memory of what is
+  collided in 2 of 30 non_obs episodes (with the 10-frame history). Then NRMP plans again from
+  the new pose, and another break follows if the robot stays stuck. A fast point near (a mover:
+  waiting may help there, and backing away blind is how movers hit the robot) ends a break or
+  prevents one. Without a safe candidate that moves, the guard's usual choice stands. The break needs a memory of what is
   behind longer than the stall: ``planner=mfneupan_static`` keeps a 3 s history and the
   static-point memory (:mod:`mfneupan_jax.perception`, step 11; README, "Static worlds").
 

@@ -252,7 +252,8 @@ register_controller("neupan_gtvel", _neupan_gtvel_factory)
 # perception + prediction + planner from raw points (issue 3), imported on first use
 register_controller("mfneupan", "mfneupan_jax.multiframe:irsim_controller")
 register_controller("mfneupan_gtvel", "mfneupan_jax.multiframe:irsim_oracle_controller")
-# mfneupan for static scenes: the stall break and a 3 s history (planner/mfneupan_static.yaml)
+# mfneupan for static scenes: the stall break, a 3 s history and the static-point memory
+# (planner/mfneupan_static.yaml)
 register_controller("mfneupan_static", "mfneupan_jax.multiframe:irsim_controller")
 
 
