@@ -39,3 +39,9 @@ lidar:
   angle_range: null   # rad, centred on the heading
   number: null        # beams
   range_max: null     # m
+# Tracking comparison on identical inputs (evaluation only, planner=mfneupan and its presets):
+# name -> overrides of planner.perception for a perception that watches the driving planner's
+# scans without steering. Each is scored like the planner's own (velocity RMSE, identity
+# switches) in the JSON (episodes[].shadow_perception, summary.shadow_perception) and the table:
+#   'shadow_perception={split: {split_radius: 1.0}, no_icp: {icp_iterations: 0}}'
+shadow_perception: null

@@ -87,9 +87,19 @@ def main(cfg: DictConfig) -> dict:
         bar.set_postfix(seed=ep["seed"], ok=ep["success"], coll=ep["collision"], steps=ep["steps"])
         steps.reset()
 
+    shadows = raw.get("shadow_perception") or {}
+
+    def make_controller():
+        ctrl = sim.make_controller(name, raw["planner"], raw["robot"])
+        if shadows and not hasattr(ctrl, "add_shadow_perception"):
+            raise ValueError(f"shadow_perception needs a multi-frame planner (planner=mfneupan...), not {name!r}")
+        for sname, overrides in shadows.items():
+            ctrl.add_shadow_perception(sname, overrides)
+        return ctrl
+
     report = sim.run_episodes(
         world,
-        lambda: sim.make_controller(name, raw["planner"], raw["robot"]),
+        make_controller,
         seeds,
         route,
         settings,
@@ -98,9 +108,6 @@ def main(cfg: DictConfig) -> dict:
     )
     steps.close()
     bar.close()
-
-    import irsim  # noqa: PLC0415 - already imported by the run
-    import jax  # noqa: PLC0415
 
     report["settings"] = {
         "world": str(world),
@@ -114,8 +121,10 @@ def main(cfg: DictConfig) -> dict:
         "repair_phantom_returns": settings.repair_phantom_returns,
         "planner": raw["planner"],
         "robot": raw["robot"],
-        "versions": {"ir-sim": irsim.__version__, "jax": jax.__version__, "python": platform.python_version()},
+        "shadow_perception": shadows or None,
+        "versions": sim.versions(),
         "machine": platform.machine(),
+        "cpu": sim.cpu_name(),
         "xla_flags": os.environ.get("XLA_FLAGS"),
         "step_ms": "wall time of controller.act() per step (includes jit compile on the first call)",
     }

@@ -358,6 +358,51 @@ def _mf_planner_step(leaves, treedef, *args):
 _mf_planner_step_jit = jax.jit(_mf_planner_step, static_argnums=(1, 2, 3, 4, 5))
 
 
+def _world_to_sensor(cfg: PerceptionConfig, pose, pts) -> np.ndarray:
+    """``(N, 2)`` world-frame points -> the sensor frame of ``cfg``'s mount at ``pose`` (float32)."""
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    rel = pts.astype(np.float64) - pose[None, :2]
+    pts = np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]], 1)
+    off = np.asarray(cfg.sensor_offset[:2], np.float64)
+    if np.any(off != 0) or cfg.sensor_yaw != 0:
+        cy, sy = np.cos(cfg.sensor_yaw), np.sin(cfg.sensor_yaw)
+        rel = pts - off[None]
+        pts = np.stack([cy * rel[:, 0] + sy * rel[:, 1], -sy * rel[:, 0] + cy * rel[:, 1]], 1)
+    return pts.astype(np.float32)
+
+
+_perceive_jit = jax.jit(perception_lib.perceive, static_argnums=0)
+
+
+class ShadowPerception:
+    """A second perception that watches the same scans as a planner without steering it.
+
+    Evaluation only: ``run_irsim``'s ``shadow_perception`` scores several perception settings on
+    identical inputs (the driving planner's scans and poses), which compares trackers without the
+    closed loop's chaos (a different estimate changes the path and so every later scan).
+    """
+
+    def __init__(self, cfg: PerceptionConfig, max_input_points: int):
+        self.cfg = cfg
+        self.max_input_points = int(max_input_points)
+        self.reset()
+
+    def reset(self) -> None:
+        self.state = perception_lib.init_state(self.cfg)
+
+    def observe(self, pose, points):
+        """``points (N, 2)`` world frame -> ``(velocity (N, 2), track id (N,))`` per input point."""
+        pose = _check_pose(pose)
+        pts_w = np.asarray(points, np.float64).reshape(-1, 2)
+        pts, m, _ = perception_lib.pad_points(pts_w, self.max_input_points)
+        self.state, out = _perceive_jit(self.cfg, self.state, _world_to_sensor(self.cfg, pose, pts), m,
+                                        np.asarray(pose, np.float32))
+        out = jax.tree.map(np.asarray, out)
+        diag = {"points": out.points[out.mask], "point_velocities": out.velocities[out.mask],
+                "point_track_ids": out.point_track_id[out.mask]}
+        return _per_input(diag, pts_w.shape[0], pts_w)
+
+
 def _check_pose(pose) -> np.ndarray:
     p = np.asarray(pose, np.float64).reshape(-1)
     if p.shape != (3,) or not np.all(np.isfinite(p)):
@@ -482,15 +527,7 @@ class MfNeuPAN:
         if frame == "world":
             if pts.shape[1] != 2:
                 raise ValueError("world-frame input must be 2-D points (N, 2)")
-            c, s = np.cos(pose[2]), np.sin(pose[2])
-            rel = pts.astype(np.float64) - pose[None, :2]
-            pts = np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]], 1)
-            off = np.asarray(self.perception_cfg.sensor_offset[:2], np.float64)
-            if np.any(off != 0) or self.perception_cfg.sensor_yaw != 0:
-                cy, sy = np.cos(self.perception_cfg.sensor_yaw), np.sin(self.perception_cfg.sensor_yaw)
-                rel = pts - off[None]
-                pts = np.stack([cy * rel[:, 0] + sy * rel[:, 1], -sy * rel[:, 0] + cy * rel[:, 1]], 1)
-            pts = pts.astype(np.float32)
+            pts = _world_to_sensor(self.perception_cfg, pose, pts)
         self.n_subsampled_total += n_sub
         if self.planner.state is None:
             self.planner.reset(pose)
@@ -546,11 +583,31 @@ class MfNeuPANController:
     def __init__(self, planner_cfg: Mapping[str, Any], robot_cfg: Mapping[str, Any] | None = None,
                  checkpoint=None):
         self.mf = MfNeuPAN.from_dict(planner_cfg, robot_cfg, checkpoint=checkpoint)
+        self.shadows: dict[str, ShadowPerception] = {}
+
+    def add_shadow_perception(self, name: str, overrides: Mapping[str, Any] | None = None) -> None:
+        """Also runs a :class:`ShadowPerception`: this planner's perception config with
+        ``overrides`` (strict keys), on the same scans; :meth:`shadow_estimates` returns its per-point
+        estimates for the runner's scores. Evaluation only."""
+        if overrides is not None and not isinstance(overrides, Mapping):
+            raise ConfigError(f"shadow_perception.{name}: expected a mapping of perception keys, "
+                              f"got {type(overrides).__name__}")
+        base = dataclasses.asdict(self.mf.perception_cfg)
+        cfg = from_dict(PerceptionConfig, {**base, **dict(overrides or {})}, f"shadow_perception.{name}")
+        self.shadows[str(name)] = ShadowPerception(cfg, self.mf.multiframe_cfg.max_input_points)
+
+    def shadow_estimates(self, obs) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Each shadow perception's ``(velocity (N, 2), track id (N,))`` per point of ``obs``
+        (the runner calls it after the timed :meth:`act`, so step times exclude it)."""
+        pts = np.asarray(obs.points, np.float64).reshape(-1, 2)
+        return {k: sh.observe(obs.pose, pts) for k, sh in self.shadows.items()}
 
     def reset(self, pose, route_waypoints, curve_style, min_radius) -> None:
         self.mf.set_path(np.asarray(route_waypoints, np.float64), curve_style=curve_style,
                          min_radius=float(min_radius))
         self.mf.reset(np.asarray(pose, np.float64))
+        for sh in self.shadows.values():
+            sh.reset()
 
     def _step(self, obs, pts):
         return self.mf.step(obs.pose, pts)

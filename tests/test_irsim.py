@@ -339,6 +339,40 @@ def test_true_velocity_hook_and_metrics():
     assert ep["id_switches"] == 0
 
 
+def test_shadow_estimates_are_scored_like_the_controllers_own():
+    class Shadowed(PurePursuit):
+        uses_true_velocities = True
+
+        def act(self, obs):
+            res = super().act(obs)
+            n = len(obs.points)
+            return ie.ControlResult(res.action, res.arrived, {"point_velocities": obs.velocities,
+                                                              "point_track_ids": np.zeros(n, int)})
+
+        def shadow_estimates(self, obs):
+            n = len(obs.points)
+            return {"off": (obs.velocities + [0.3, 0.4], np.zeros(n, int)),
+                    "no_ids": (obs.velocities, None)}
+
+    world = SHARED / "dyna_non_obs" / "env.yaml"
+    if not world.is_file():
+        pytest.skip("shared reference worlds not available")
+    report = ie.run_episodes(world, lambda: Shadowed(speed=1.0), [1, 2], None, ie.EpisodeSettings(max_steps=20))
+    for ep in report["episodes"]:
+        assert ep["velocity_rmse_mps"] == pytest.approx(0.0, abs=1e-9)
+        assert ep["shadow_perception"]["off"]["velocity_rmse_mps"] == pytest.approx(0.5, rel=1e-6)
+        assert ep["shadow_perception"]["off"]["id_switches"] == 0
+        assert ep["shadow_perception"]["no_ids"] == {"velocity_rmse_mps": pytest.approx(0.0, abs=1e-9),
+                                                     "velocity_rmse_moving_mps": pytest.approx(0.0, abs=1e-9),
+                                                     "id_switches": None}
+    s = report["summary"]["shadow_perception"]
+    assert s["off"]["velocity_rmse_mps_mean"] == pytest.approx(0.5, rel=1e-6)
+    assert s["off"]["id_switches_total"] == 0 and s["no_ids"]["id_switches_total"] is None
+    text = ie.format_table(report)
+    assert "tracking" in text and "off" in text and "0.500" in text
+    json.dumps(report)  # JSON-ready
+
+
 def test_controller_registry():
     assert {"neupan", "neupan_gtvel", "mfneupan"} <= set(ie.CONTROLLERS)
     ie.register_controller("_test_pp", lambda cfg, robot: PurePursuit(**cfg))

@@ -278,6 +278,49 @@ def test_oracle_controller_feeds_true_velocities_and_registry():
         ctrl.mf.step(np.zeros(3), pts, true_velocities=vel[:-1])
 
 
+def test_shadow_perception_watches_the_same_scans():
+    """A shadow with the planner's own perception config reproduces the planner's estimates
+    exactly; one with overrides runs on the same scans; bad overrides fail loudly."""
+    pytest.importorskip("flax")
+    import pathlib
+    from types import SimpleNamespace
+
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from mfneupan_jax.config import ConfigError
+    from mfneupan_jax.sim import irsim_env as ie
+
+    configs = pathlib.Path(__file__).resolve().parents[1] / "configs"
+    with initialize_config_dir(config_dir=str(configs), version_base=None):
+        a = OmegaConf.to_container(compose("run_irsim", ["planner=mfneupan"]), resolve=True)
+    ctrl = ie.make_controller("mfneupan", a["planner"], a["robot"])
+    ctrl.add_shadow_perception("same", {})
+    ctrl.add_shadow_perception("no_icp", {"icp_iterations": 0})
+    assert ctrl.shadows["no_icp"].cfg.icp_iterations == 0
+    assert ctrl.shadows["same"].cfg == ctrl.mf.perception_cfg
+    with pytest.raises(ConfigError, match="shadow_perception.bad.*unknown key"):
+        ctrl.add_shadow_perception("bad", {"no_such_key": 1})
+    with pytest.raises(ConfigError, match="mapping"):
+        ctrl.add_shadow_perception("bad", 3)
+    route = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
+    rng = np.random.default_rng(0)
+    for episode in range(2):  # reset() restarts the shadows too
+        ctrl.reset(np.zeros(3), route, "line", 1.0)
+        pose = np.zeros(3)
+        for k in range(12):
+            pts = np.concatenate([_blob([5.0 + 0.1 * k, 1.5], rng), _blob([6.0, -1.5 + 0.08 * k], rng)])
+            obs = SimpleNamespace(pose=pose, points=pts, velocities=None, step_index=k, dt=0.1)
+            res = ctrl.act(obs)
+            sh = ctrl.shadow_estimates(obs)
+            np.testing.assert_array_equal(sh["same"][0], res.extra["point_velocities"])
+            np.testing.assert_array_equal(sh["same"][1], res.extra["point_track_ids"])
+            assert sh["no_icp"][0].shape == (len(pts), 2) and sh["no_icp"][1].shape == (len(pts),)
+            pose = pose + [0.05, 0.0, 0.0]
+        assert np.abs(sh["same"][0]).max() > 0.5  # moving blobs were estimated as moving
+        assert set(sh["same"][1]) == {0, 1}  # ids restart with the episode
+
+
 def test_unseen_guard_takes_the_perception_view():
     """``planner=mfneupan``'s guard_unseen_* view comes from its perception config unless set."""
     pytest.importorskip("flax")

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import importlib
 import io
 import logging
@@ -145,7 +146,9 @@ class ControlResult:
 @runtime_checkable
 class Controller(Protocol):
     """A closed-loop controller. ``uses_true_velocities`` (optional attribute, default False)
-    asks the runner to put the simulator's true point velocities into ``Observation``."""
+    asks the runner to put the simulator's true point velocities into ``Observation``. An
+    optional ``shadow_estimates(obs) -> {name: (velocities (N, 2), track ids (N,))}``, called
+    after the timed ``act``, has further perceptions scored on the same scans (evaluation only)."""
 
     def reset(
         self, pose: np.ndarray, route_waypoints: np.ndarray, curve_style: str, min_radius: float
@@ -617,6 +620,40 @@ def _ms_stats(ms: Sequence[float]) -> tuple[float | None, float | None]:
     return float(np.median(a)), float(np.percentile(a, 95))
 
 
+class _TrackingScore:
+    """Velocity-estimate errors and identity switches of one perception, accumulated per step."""
+
+    def __init__(self):
+        self.vel_sq, self.vel_sq_moving, self.vel_n, self.vel_n_moving = 0.0, 0.0, 0, 0
+        self.ids = _IdSwitchCounter()
+        self.have_ids = False
+
+    def update(self, est, tids, true_vel, owners_fn, moving) -> None:
+        """``est``/``tids``: per-input estimates (or None); ``owners_fn()``: true object of each point."""
+        if est is not None:
+            est = np.asarray(est, dtype=np.float64).reshape(-1, 2)
+            if est.shape == true_vel.shape:
+                err = np.sum((est - true_vel) ** 2, axis=1)
+                mv = np.linalg.norm(true_vel, axis=1) > 0.05
+                self.vel_sq += float(err.sum())
+                self.vel_n += len(err)
+                self.vel_sq_moving += float(err[mv].sum())
+                self.vel_n_moving += int(mv.sum())
+        if tids is not None:
+            tids = np.asarray(tids).reshape(-1).astype(int)
+            if tids.shape[0] == len(true_vel):
+                self.have_ids = True
+                self.ids.update(owners_fn(), tids, moving)
+
+    def metrics(self) -> dict[str, Any]:
+        return {
+            "velocity_rmse_mps": math.sqrt(self.vel_sq / self.vel_n) if self.vel_n else None,
+            "velocity_rmse_moving_mps": (math.sqrt(self.vel_sq_moving / self.vel_n_moving)
+                                         if self.vel_n_moving else None),
+            "id_switches": self.ids.switches if self.have_ids else None,
+        }
+
+
 class _IdSwitchCounter:
     """Counts identity switches: a true moving object whose majority track id changes."""
 
@@ -684,9 +721,8 @@ def _run_loop(env, controller, seed, route, settings, on_step) -> dict[str, Any]
     break_steps = 0
     phantom_returns = 0
     ctrl_arrived = False
-    vel_sq, vel_sq_moving, vel_n, vel_n_moving = 0.0, 0.0, 0, 0
-    id_counter = _IdSwitchCounter()
-    have_ids = False
+    score = _TrackingScore()
+    shadow_scores: dict[str, _TrackingScore] = {}
     trajectory = [start.tolist()] if settings.record_trajectory else None
     start_outlines = _obstacle_outlines(env) if settings.record_trajectory else None
     pose = start
@@ -710,22 +746,11 @@ def _run_loop(env, controller, seed, route, settings, on_step) -> dict[str, Any]
         extra = res.extra or {}
         stopped_steps += int(bool(extra.get("stopped", False)))
         break_steps += int(bool(extra.get("stall_break", False)))
-        est = extra.get("point_velocities")
-        if est is not None:
-            est = np.asarray(est, dtype=np.float64).reshape(-1, 2)
-            if est.shape == vel.shape:
-                err = np.sum((est - vel) ** 2, axis=1)
-                mv = np.linalg.norm(vel, axis=1) > 0.05
-                vel_sq += float(err.sum())
-                vel_n += len(err)
-                vel_sq_moving += float(err[mv].sum())
-                vel_n_moving += int(mv.sum())
-        tids = extra.get("point_track_ids")
-        if tids is not None:
-            tids = np.asarray(tids).reshape(-1).astype(int)
-            if tids.shape[0] == len(pts):
-                have_ids = True
-                id_counter.update(_point_owner(env, pts), tids, moving)
+        owners = functools.cache(lambda: _point_owner(env, pts))
+        score.update(extra.get("point_velocities"), extra.get("point_track_ids"), vel, owners, moving)
+        shadow_fn = getattr(controller, "shadow_estimates", None)
+        for name, (s_vel, s_ids) in (shadow_fn(obs) if shadow_fn is not None else {}).items():
+            shadow_scores.setdefault(name, _TrackingScore()).update(s_vel, s_ids, vel, owners, moving)
         if settings.save_gif:
             opt = extra.get("opt_states")
             if opt is not None:
@@ -771,16 +796,43 @@ def _run_loop(env, controller, seed, route, settings, on_step) -> dict[str, Any]
         "step_ms_median_after_first": med_w,
         "step_ms_p95_after_first": p95_w,
         "route_length_m": round(_polyline_length(full_route.waypoints), 3),
-        "velocity_rmse_mps": math.sqrt(vel_sq / vel_n) if vel_n else None,
-        "velocity_rmse_moving_mps": math.sqrt(vel_sq_moving / vel_n_moving) if vel_n_moving else None,
-        "id_switches": id_counter.switches if have_ids else None,
+        **score.metrics(),
     }
+    if shadow_scores:
+        ep["shadow_perception"] = {k: v.metrics() for k, v in shadow_scores.items()}
     if trajectory is not None:
         ep["trajectory"] = trajectory
         ep["route"] = np.round(full_route.waypoints[:, :2], 3).tolist()
         ep["obstacles"] = start_outlines
     ep["_step_ms"] = step_ms  # pooled by summarize(); dropped from the JSON by run_episodes()
     return ep
+
+
+def versions() -> dict[str, str | None]:
+    """Versions of what decides an episode's floating-point path (for the report's settings)."""
+    from importlib import metadata  # noqa: PLC0415
+    import platform  # noqa: PLC0415
+
+    out: dict[str, str | None] = {"python": platform.python_version()}
+    for pkg in ("ir-sim", "jax", "jaxlib", "numpy", "shapely", "scipy"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = None
+    return out
+
+
+def cpu_name() -> str | None:
+    """The CPU model and its widest SIMD set (XLA compiles for the host, so episodes, chaotic as
+    they are, can differ between machines), or None where /proc/cpuinfo is absent."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return None
+    model = next((ln.split(":", 1)[1].strip() for ln in text.splitlines() if ln.startswith("model name")), "?")
+    flags = next((ln.split(":", 1)[1].split() for ln in text.splitlines() if ln.startswith("flags")), [])
+    simd = next((f for f in ("avx512f", "avx2", "avx", "sse4_2") if f in flags), "?")
+    return f"{model} ({simd})"
 
 
 def _polyline_length(w: np.ndarray) -> float:
@@ -803,7 +855,7 @@ def summarize(episodes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     rmse = [e["velocity_rmse_mps"] for e in episodes if e.get("velocity_rmse_mps") is not None]
     ids = [e["id_switches"] for e in episodes if e.get("id_switches") is not None]
     n_coll = sum(bool(e["collision"]) for e in episodes)
-    return {
+    out = {
         "episodes": n,
         "success": len(succ),
         "success_rate": (len(succ) / n) if n else None,
@@ -822,6 +874,26 @@ def summarize(episodes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         "velocity_rmse_mps_mean": float(np.mean(rmse)) if rmse else None,
         "id_switches_total": int(sum(ids)) if ids else None,
         "phantom_returns_total": int(sum(e.get("phantom_returns", 0) for e in episodes)),
+    }
+    shadows = sorted({k for e in episodes for k in e.get("shadow_perception", {})})
+    if shadows:
+        out["shadow_perception"] = {k: _tracking_summary([e["shadow_perception"][k] for e in episodes
+                                                          if k in e.get("shadow_perception", {})])
+                                    for k in shadows}
+    return out
+
+
+def _tracking_summary(metrics: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Episode means of the RMSEs and the total of identity switches."""
+    def mean(key):
+        v = [m[key] for m in metrics if m.get(key) is not None]
+        return float(np.mean(v)) if v else None
+
+    ids = [m["id_switches"] for m in metrics if m.get("id_switches") is not None]
+    return {
+        "velocity_rmse_mps_mean": mean("velocity_rmse_mps"),
+        "velocity_rmse_moving_mps_mean": mean("velocity_rmse_moving_mps"),
+        "id_switches_total": int(sum(ids)) if ids else None,
     }
 
 
@@ -897,4 +969,18 @@ def format_table(report: Mapping[str, Any]) -> str:
         f"  step_ms median {f(s['step_ms_median'])} p95 {f(s['step_ms_p95'])}"
         f"  min clearance {f(s['min_clearance_m_min'], '{:.3f}')} m"
     )
+    shadows = s.get("shadow_perception") or {}
+    if s.get("velocity_rmse_mps_mean") is not None or shadows:
+        rows = [("(planner)", {"velocity_rmse_mps_mean": s.get("velocity_rmse_mps_mean"),
+                               "velocity_rmse_moving_mps_mean": _tracking_summary(
+                                   report["episodes"])["velocity_rmse_moving_mps_mean"],
+                               "id_switches_total": s.get("id_switches_total")})]
+        rows += sorted(shadows.items())
+        w = max(len(r[0]) for r in rows)
+        lines.append("tracking (episode means; shadows watch the planner's scans):")
+        lines.append(f"  {'perception'.ljust(w)}  rmse_mps  rmse_moving_mps  id_switches")
+        for k, m in rows:
+            lines.append(f"  {k.ljust(w)}  {f(m['velocity_rmse_mps_mean'], '{:.3f}'):>8}"
+                         f"  {f(m['velocity_rmse_moving_mps_mean'], '{:.3f}'):>15}"
+                         f"  {f(m['id_switches_total'], '{}'):>11}")
     return "\n".join(lines)
