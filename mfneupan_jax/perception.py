@@ -28,6 +28,14 @@ Pipeline of :func:`perceive` (one frame)
    ``w_ij = exp(-d_ij^2 / (2 smooth_sigma^2)) [d_ij <= smooth_radius]`` over valid ``j`` (``i``
    included, so ``w_ii = 1``), ``p_i <- sum_j w_ij p_j / sum_j w_ij``.
 6. *DBSCAN* (:func:`dbscan`), ``eps``, ``min_pts`` (the point itself counts, as in scikit-learn).
+6b. *Track-guided split* (``split_radius > 0``, off by default; :func:`split_clusters`): with
+   ``eps = 1 m`` two movers closer than 1 m form one DBSCAN cluster, whose single centre lies
+   between them; one track then takes it and its velocity, the other starves. A confirmed track
+   (``hits >= min_hits``) *claims* a cluster when at least ``min_pts`` of its points lie within
+   ``split_radius`` of the track's predicted position ``p + dt v``. A cluster claimed by two or
+   more tracks is split: each of its points goes to the nearest claiming track's predicted
+   position (a Voronoi split), and each part is a cluster of its own. Clusters claimed once or not
+   at all are left as DBSCAN made them; labels are renumbered in DBSCAN order.
 7. *Clusters*: centre = mean of its points, extent = diagonal of its axis-aligned bounding box.
 8. *Tracking* (:func:`update_tracks`): constant-velocity Kalman filter per track, state
    ``x = [px, py, vx, vy]``::
@@ -103,6 +111,7 @@ __all__ = [
     "gaussian_smooth",
     "dbscan",
     "cluster_stats",
+    "split_clusters",
     "kalman_matrices",
     "kalman_predict",
     "kalman_update",
@@ -157,6 +166,9 @@ class PerceptionConfig:
       memory_cell: grid cell (m) of the memory: at most one memory point per cell.
       memory_range: memory points farther than this from the robot are forgotten, m.
       memory_max_speed: only points of confirmed tracks slower than this enter the memory, m/s.
+      split_radius: ``> 0`` splits a cluster that holds several confirmed tracks (step 6b): a
+        track claims a cluster when ``min_pts`` of its points lie within this distance of the
+        track's predicted position, m; 0 = off.
     """
 
     max_points: int = 128
@@ -198,6 +210,7 @@ class PerceptionConfig:
     memory_cell: float = 0.15
     memory_range: float = 10.0
     memory_max_speed: float = 0.1
+    split_radius: float = 0.0
 
     def __post_init__(self):
         for name in ("max_points", "max_clusters", "max_tracks", "min_pts"):
@@ -217,6 +230,8 @@ class PerceptionConfig:
         for name in ("dt", "voxel_size", "eps", "gate", "range_max", "measurement_noise"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PerceptionConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.split_radius < 0:
+            raise ValueError(f"PerceptionConfig.split_radius must be >= 0, got {self.split_radius}")
         if not 0.0 <= self.alpha < 1.0:
             raise ValueError(f"PerceptionConfig.alpha must be in [0, 1), got {self.alpha}")
         if self.height_max < self.height_min or self.range_max < self.range_min:
@@ -276,6 +291,7 @@ class PerceptionCounters(NamedTuple):
     n_tracks: jax.Array  # alive tracks after this frame
     n_births: jax.Array
     n_births_dropped: jax.Array  # unmatched clusters that found no free track slot
+    n_split_added: jax.Array  # clusters added by the track-guided split (step 6b; 0 when off)
 
 
 class PerceptionOutput(NamedTuple):
@@ -283,7 +299,7 @@ class PerceptionOutput(NamedTuple):
     velocities: jax.Array  # (M, 2) estimated point velocities (zero for static / noise)
     mask: jax.Array  # (M,) bool
     source_index: jax.Array  # (M,) int32 row of the input cloud, -1 padding
-    labels: jax.Array  # (M,) int32 DBSCAN label, -1 noise / padding
+    labels: jax.Array  # (M,) int32 cluster label (DBSCAN, then the step 6b split), -1 noise / padding
     point_track: jax.Array  # (M,) int32 track slot, -1 none
     point_track_id: jax.Array  # (M,) int32 track id, -1 none
     history_points: jax.Array  # (H*M, 2) world frame, advanced to the current time
@@ -521,6 +537,40 @@ def cluster_stats(points, labels, max_clusters: int):
     ext = jnp.where(valid[:, None], hi - lo, 0.0)
     extent = jnp.sqrt(jnp.sum(ext * ext, axis=-1))
     return centre, cnt, extent, valid
+
+
+def split_clusters(points, mask, labels, track_pos, track_ok, radius: float, min_pts: int):
+    """Track-guided split of DBSCAN clusters that hold several tracks (module docstring, step 6b).
+
+    Args:
+      points: ``(M, 2)``; mask ``(M,)``; labels ``(M,)`` DBSCAN labels (-1 noise / padding).
+      track_pos: ``(K, 2)`` predicted track positions (same frame as ``points``).
+      track_ok: ``(K,)`` bool, tracks that may claim a cluster.
+      radius: claim radius, m; min_pts: points within ``radius`` a claim needs.
+
+    Returns:
+      ``(labels (M,) int32, n_added () int32)``: the new labels, consecutive from 0 in the order
+      of the DBSCAN labels (a split cluster's parts in track-slot order), and how many clusters
+      the splits added.
+    """
+    M, K = labels.shape[0], track_pos.shape[0]
+    valid = mask & (labels >= 0)
+    lab = jnp.where(valid, labels, M)  # row M: no cluster
+    d2 = jnp.sum((points[:, None, :] - track_pos[None, :, :]) ** 2, axis=-1)  # (M, K)
+    near = (d2 <= radius * radius) & track_ok[None, :] & valid[:, None]
+    # claims (cluster, track): points of the cluster within the radius of the track
+    n_near = jax.ops.segment_sum(near.astype(jnp.int32), lab, num_segments=M + 1)  # (M + 1, K)
+    claim_c = n_near >= min_pts
+    split_c = jnp.sum(claim_c.astype(jnp.int32), axis=1) >= 2
+    claim = claim_c[lab]
+    part = jnp.argmin(jnp.where(claim, d2, jnp.inf), axis=1)
+    sub = jnp.where(split_c[lab], part + 1, 0)  # 0: the whole cluster
+    # renumber the occupied (cluster, part) cells in row-major order: DBSCAN order, then slot
+    present = jnp.zeros((M + 1, K + 1), bool).at[lab, sub].set(True).at[M].set(False)
+    rank = (jnp.cumsum(present.reshape(-1).astype(jnp.int32)) - 1).reshape(M + 1, K + 1)
+    new = jnp.where(valid, rank[lab, sub], -1).astype(jnp.int32)
+    n_added = jnp.sum(present.astype(jnp.int32)) - jnp.sum(jnp.any(present, axis=1).astype(jnp.int32))
+    return new, n_added
 
 
 # ----------------------------------------------------------------------------- Kalman filter
@@ -881,6 +931,12 @@ def perceive(cfg: PerceptionConfig, state: PerceptionState, cloud, cloud_mask, p
     pts, msk, src, counts = preprocess(cfg, cloud, cloud_mask, pose)
     labels, _ = dbscan(pts, msk, cfg.eps, cfg.min_pts)
     n_clusters = jnp.max(labels) + 1
+    n_split_added = jnp.zeros((), jnp.int32)
+    if cfg.split_radius > 0:
+        tr = state.tracks
+        pred = tr.x[:, :2] + cfg.dt * tr.x[:, 2:] - pose[None, :2]  # local frame
+        labels, n_split_added = split_clusters(pts, msk, labels, pred, tr.alive & (tr.hits >= cfg.min_hits),
+                                               cfg.split_radius, cfg.min_pts)
     centres, _, extent, cvalid = cluster_stats(pts, labels, cfg.max_clusters)
     world = pts + pose[None, :2]
     centres_w = centres + pose[None, :2]
@@ -953,6 +1009,7 @@ def perceive(cfg: PerceptionConfig, state: PerceptionState, cloud, cloud_mask, p
         n_tracks=jnp.sum(tracks.alive.astype(jnp.int32)),
         n_births=n_births,
         n_births_dropped=n_births_dropped,
+        n_split_added=n_split_added,
     )
     out = PerceptionOutput(
         points=world,

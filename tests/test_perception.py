@@ -161,6 +161,113 @@ def test_perceive_tracks_two_passing_obstacles_and_static_wall():
     assert int(out.counters.n_tracks) == 3 and int(state.next_id) == 3  # a, b, wall: no re-births
 
 
+def _arc(centre, r=0.5, n=12):
+    """The near face of a disc seen from the origin (+x side hidden)."""
+    a = np.linspace(-1.2, 1.2, n) + np.pi
+    return np.asarray(centre)[None] + r * np.stack([np.cos(a), np.sin(a)], 1)
+
+
+def test_split_clusters_by_claiming_tracks():
+    rng = np.random.default_rng(3)
+    a, b = _blob([4.0, 0.6], rng, n=10, r=0.3), _blob([4.0, -0.6], rng, n=10, r=0.3)
+    far = _blob([9.0, 5.0], rng, n=10, r=0.3)
+    pts = np.concatenate([a, b, far]).astype(np.float32)
+    M = 40
+    P_, m = _pad(pts, M)
+    labels, _ = _dbscan(P_, m, 1.0, 3)
+    labels = np.asarray(labels)
+    assert labels[0] == labels[10] != labels[20]  # DBSCAN merges a and b (0.6 m apart)
+    split = jax.jit(P.split_clusters, static_argnums=(5, 6))
+    tracks = jnp.asarray([[4.0, 0.6], [4.0, -0.6], [9.0, 5.0], [0.0, 0.0]], jnp.float32)
+    ok = jnp.asarray([True, True, True, False])
+    new, added = map(np.asarray, split(P_, m, jnp.asarray(labels), tracks, ok, 1.0, 3))
+    assert int(added) == 1
+    assert len(set(new[:10])) == 1 and len(set(new[10:20])) == 1 and len(set(new[20:30])) == 1
+    assert len({new[0], new[10], new[20]}) == 3
+    assert sorted(set(new[:30])) == [0, 1, 2] and np.all(new[30:] == -1)  # consecutive, padding -1
+    # DBSCAN order kept: the merged cluster (label 0) comes before the far one
+    assert max(new[0], new[10]) < new[20]
+    # one claiming track (or a track that may not claim): the clusters stay as DBSCAN made them
+    for ok1 in ([True, False, True, False], [True, True, True, False]):
+        t1 = tracks if ok1[1] is False else tracks.at[1].set([30.0, 30.0])
+        same, added = map(np.asarray, split(P_, m, jnp.asarray(labels), t1, jnp.asarray(ok1), 1.0, 3))
+        assert int(added) == 0
+        np.testing.assert_array_equal(same, labels)
+    # a track needs min_pts of the cluster's points within the radius to claim it
+    lone = tracks.at[1].set([4.0, -1.3])  # 0.4 m beyond b's far edge: no point of b within 0.3 m
+    same, added = map(np.asarray, split(P_, m, jnp.asarray(labels), lone, ok, 0.3, 3))
+    assert int(added) == 0
+
+
+def _split_reference(pts, mask, labels, tracks, ok, radius, min_pts):
+    """Loops over clusters and tracks: the partition step 6b describes (label values aside)."""
+    new = np.full(len(pts), -1)
+    keys = {}
+    for c in sorted(set(labels[mask & (labels >= 0)])):
+        idx = np.flatnonzero(mask & (labels == c))
+        d2 = np.sum((pts[idx, None, :] - tracks[None]) ** 2, axis=-1)
+        claims = [k for k in range(len(tracks)) if ok[k] and np.sum(d2[:, k] <= radius**2) >= min_pts]
+        for i, row in zip(idx, d2):
+            part = claims[int(np.argmin(row[claims]))] if len(claims) >= 2 else -1
+            new[i] = keys.setdefault((c, part), len(keys))
+    return new, len(keys) - len(set(labels[mask & (labels >= 0)]))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_split_clusters_matches_a_loop_reference(seed):
+    rng = np.random.default_rng(seed)
+    M, K = 64, 8
+    n = int(rng.integers(20, M))
+    centres = rng.uniform(-4, 4, (5, 2))
+    pts = np.zeros((M, 2), np.float32)
+    pts[:n] = centres[rng.integers(0, 5, n)] + rng.normal(0, 0.6, (n, 2))
+    mask = np.arange(M) < n
+    labels = np.asarray(_dbscan(jnp.asarray(pts), jnp.asarray(mask), 1.0, 3)[0])
+    tracks = (centres[rng.integers(0, 5, K)] + rng.normal(0, 0.5, (K, 2))).astype(np.float32)
+    ok = rng.uniform(size=K) < 0.8
+    split = jax.jit(P.split_clusters, static_argnums=(5, 6))
+    new, added = map(np.asarray, split(jnp.asarray(pts), jnp.asarray(mask), jnp.asarray(labels),
+                                       jnp.asarray(tracks), jnp.asarray(ok), 0.8, 3))
+    ref, ref_added = _split_reference(pts, mask, labels, tracks, ok, 0.8, 3)
+    assert ref_added > 0  # these scenes do split
+    assert int(added) == ref_added
+    assert adjusted_rand_score(ref[mask], new[mask]) == 1.0 or len(set(ref[mask])) <= 1
+    np.testing.assert_array_equal(new == -1, ref == -1)
+    # the same partition, numbered 0.. in order of first appearance by (DBSCAN label, track slot)
+    assert sorted(set(new[new >= 0])) == list(range(len(set(ref[ref >= 0]))))
+
+
+def test_split_keeps_two_merging_movers_apart():
+    """Two movers close in until DBSCAN (eps = 1 m) merges them: without the split one track takes
+    the merged cluster (its centre between them, its velocity a blend) and the other dies; with it
+    both tracks keep their own velocity."""
+    res = {}
+    for radius in (0.0, 1.0):
+        cfg = P.PerceptionConfig(split_radius=radius)
+        state = P.init_state(cfg)
+        for k in range(30):
+            y = 1.6 - 0.035 * k  # each 0.35 m/s toward the other: merged from frame 19 (faces < 1 m apart)
+            cloud, m = _pad(np.concatenate([_arc([5.0, y]), _arc([5.0, -y])]))
+            state, out = _perceive(cfg, state, cloud, m, jnp.zeros(3))
+        out = jax.tree.map(np.asarray, out)
+        pts, vel = out.points[out.mask], out.velocities[out.mask]
+        on_up = np.linalg.norm(pts - [5.0, y], axis=1) < np.linalg.norm(pts - [5.0, -y], axis=1)
+        res[radius] = (vel[on_up].mean(0), vel[~on_up].mean(0), out.track_alive.sum(),
+                       int(out.counters.n_split_added))
+    up, down, n_alive, added = res[1.0]
+    np.testing.assert_allclose(up, [0.0, -0.35], atol=0.05)
+    np.testing.assert_allclose(down, [0.0, 0.35], atol=0.05)
+    assert n_alive == 2 and added == 1
+    up0, down0, n_alive0, added0 = res[0.0]
+    assert n_alive0 == 1 and added0 == 0
+    assert np.allclose(up0, down0)  # one velocity for both movers
+
+
+def test_split_radius_must_not_be_negative():
+    with pytest.raises(ValueError, match="split_radius"):
+        P.PerceptionConfig(split_radius=-0.1)
+
+
 def test_history_keeps_points_that_left_the_field_of_view():
     cfg = P.PerceptionConfig(history_len=10)
     rng = np.random.default_rng(1)

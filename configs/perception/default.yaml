@@ -16,6 +16,7 @@ smooth_sigma: 0.05        # Gaussian neighbourhood smoothing (<= 0 disables)
 smooth_radius: 0.15
 eps: 1.0                  # DBSCAN (the paper's)
 min_pts: 3
+split_radius: 0.0         # track-guided split of clusters holding several tracks (step 6b, m); 0 = off
 gate: 1.0                 # association gate (m)
 max_misses: 3
 min_hits: 3
