@@ -121,7 +121,8 @@ def main(cfg: DictConfig) -> list:
                      "episodes": report["episodes"], "reference": ref})
     bar.close()
 
-    out.write_text(json.dumps({"suite": suite, "max_steps": settings.max_steps, "cells": rows}, indent=1))
+    out.write_text(json.dumps({"suite": suite, "max_steps": settings.max_steps, "cells": rows,
+                               "versions": sim.versions(), "cpu": sim.cpu_name()}, indent=1))
     with open(out.with_suffix(".csv"), "w", newline="") as f:
         wr = csv.writer(f)
         wr.writerow(["world", "planner", "success", "episodes", "success_ci95_low",

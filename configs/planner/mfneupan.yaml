@@ -91,6 +91,11 @@
 #     planner_velocities false: 159/41/0 (p 0.53)  -2.5 % / +2.6 %
 # Patch not kept: the guard keeps its escape 2 / 3 / 5 / 10 more steps while it stays safe,
 #   dyna_non_obs seeds 0-59: 50/10, 46/14, 51/9, 47/13 (default 51/9)
+# Track-guided split (perception.split_radius 1.0, off; README "Merged movers"), on another
+# machine than the rows above (AMD EPYC, AVX2), default at 716024a vs the split:
+#   dyna_non_obs 0-199: 162/38/0 vs 173/27/0 (p 0.099); dyna_obs 0-49: 45/3/2 vs 42/7/1 (p 0.45)
+#   seeds 0-9: dyna_non_obs 7/3/0 both; dyna_obs 10/0/0 vs 8/2/0
+#   velocity RMSE 0.654 vs 0.599 m/s (dyna_non_obs), 0.310 vs 0.291 (dyna_obs)
 defaults:
   - neupan
   - /perception@perception: default
