@@ -63,6 +63,7 @@ __all__ = [
     "MfNeuPAN",
     "MfNeuPANController",
     "MfNeuPANOracleController",
+    "ShadowPerception",
     "irsim_controller",
     "irsim_oracle_controller",
 ]
