@@ -977,7 +977,7 @@ def format_table(report: Mapping[str, Any]) -> str:
                                "id_switches_total": s.get("id_switches_total")})]
         rows += sorted(shadows.items())
         w = max(len(r[0]) for r in rows)
-        lines.append("tracking (episode means; shadows watch the planner's scans):")
+        lines.append("tracking (episode means" + ("; shadows watch the planner's scans):" if shadows else "):"))
         lines.append(f"  {'perception'.ljust(w)}  rmse_mps  rmse_moving_mps  id_switches")
         for k, m in rows:
             lines.append(f"  {k.ljust(w)}  {f(m['velocity_rmse_mps_mean'], '{:.3f}'):>8}"
