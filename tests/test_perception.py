@@ -194,9 +194,12 @@ def test_split_clusters_by_claiming_tracks():
         assert int(added) == 0
         np.testing.assert_array_equal(same, labels)
     # a track needs min_pts of the cluster's points within the radius to claim it
-    lone = tracks.at[1].set([4.0, -1.3])  # 0.4 m beyond b's far edge: no point of b within 0.3 m
-    same, added = map(np.asarray, split(P_, m, jnp.asarray(labels), lone, ok, 0.3, 3))
+    _, added = map(np.asarray, split(P_, m, jnp.asarray(labels), tracks, ok, 0.35, 3))
+    assert int(added) == 1  # at the blob centres, 0.35 m holds every blob point
+    lone = tracks.at[1].set([4.0, -1.3])  # 0.4 m beyond b's far edge: no point of b within 0.35 m
+    same, added = map(np.asarray, split(P_, m, jnp.asarray(labels), lone, ok, 0.35, 3))
     assert int(added) == 0
+    np.testing.assert_array_equal(same, labels)
 
 
 def _split_reference(pts, mask, labels, tracks, ok, radius, min_pts):
