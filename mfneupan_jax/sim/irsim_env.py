@@ -852,8 +852,7 @@ def summarize(episodes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     pooled = [ms for e in episodes for ms in e.get("_step_ms", [])]
     med, p95 = _ms_stats(pooled)
     clear = [e["min_clearance_m"] for e in episodes if e["min_clearance_m"] is not None]
-    rmse = [e["velocity_rmse_mps"] for e in episodes if e.get("velocity_rmse_mps") is not None]
-    ids = [e["id_switches"] for e in episodes if e.get("id_switches") is not None]
+    tracking = _tracking_summary(episodes)
     n_coll = sum(bool(e["collision"]) for e in episodes)
     out = {
         "episodes": n,
@@ -871,8 +870,8 @@ def summarize(episodes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         "min_clearance_m_min": float(min(clear)) if clear else None,
         "step_ms_median": med,
         "step_ms_p95": p95,
-        "velocity_rmse_mps_mean": float(np.mean(rmse)) if rmse else None,
-        "id_switches_total": int(sum(ids)) if ids else None,
+        "velocity_rmse_mps_mean": tracking["velocity_rmse_mps_mean"],
+        "id_switches_total": tracking["id_switches_total"],
         "phantom_returns_total": int(sum(e.get("phantom_returns", 0) for e in episodes)),
     }
     shadows = sorted({k for e in episodes for k in e.get("shadow_perception", {})})
@@ -971,11 +970,7 @@ def format_table(report: Mapping[str, Any]) -> str:
     )
     shadows = s.get("shadow_perception") or {}
     if s.get("velocity_rmse_mps_mean") is not None or shadows:
-        rows = [("(planner)", {"velocity_rmse_mps_mean": s.get("velocity_rmse_mps_mean"),
-                               "velocity_rmse_moving_mps_mean": _tracking_summary(
-                                   report["episodes"])["velocity_rmse_moving_mps_mean"],
-                               "id_switches_total": s.get("id_switches_total")})]
-        rows += sorted(shadows.items())
+        rows = [("(planner)", _tracking_summary(report["episodes"])), *sorted(shadows.items())]
         w = max(len(r[0]) for r in rows)
         lines.append("tracking (episode means" + ("; shadows watch the planner's scans):" if shadows else "):"))
         lines.append(f"  {'perception'.ljust(w)}  rmse_mps  rmse_moving_mps  id_switches")
