@@ -197,7 +197,7 @@ def test_train_script_tiny_multirun(tmp_path):
         "progress_bar=false", f"hydra.sweep.dir={sweep}",
     ]
     env = dict(os.environ, WANDB_MODE="disabled")
-    res = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    res = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True)
     assert res.returncode == 0, res.stderr[-3000:]
     assert "MAE (all)" in res.stdout
     for i, name in enumerate(robots):

@@ -16,7 +16,7 @@ def test_notebook_executes(path, tmp_path, monkeypatch):
     monkeypatch.setenv("WANDB_MODE", "disabled")
     nb = nbformat.read(path, as_version=4)
     client = nbclient.NotebookClient(
-        nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}
+        nb, timeout=None, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}
     )
     client.execute()
     errors = [

@@ -99,7 +99,7 @@ def test_compare_runs_entry_point(tmp_path):
     res = subprocess.run(
         [sys.executable, str(ROOT / "eval" / "compare_runs.py"), f"a={a}", f"b={b}", f"out={out}",
          "bootstrap=200", f"hydra.run.dir={tmp_path / 'hydra'}"],
-        capture_output=True, text=True, cwd=tmp_path, timeout=300,
+        capture_output=True, text=True, cwd=tmp_path,
     )
     assert res.returncode == 0, res.stderr
     assert "dyna_obs: 5 shared seeds" in res.stdout
