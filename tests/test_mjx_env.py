@@ -241,10 +241,12 @@ def test_rollout_gradient_matches_finite_differences(dune):
         p = params._replace(weights=with_log_weights(params.weights, names, theta))
         return M.episode_loss(M.rollout(p, pcfg, env, scene, path), cfg, loss_cfg)[0]
 
-    grad = np.asarray(jax.jit(jax.grad(loss))(theta0))
-    f = jax.jit(loss)
+    # one compile serves both: the loss values for the central differences come from the same
+    # jitted value_and_grad (compiling jax.jit(loss) too would double the test's cost)
+    f = jax.jit(jax.value_and_grad(loss))
+    grad = np.asarray(f(theta0)[1])
     h = 0.01
-    fd = np.array([(f(theta0.at[i].add(h)) - f(theta0.at[i].add(-h))) / (2 * h) for i in range(2)])
+    fd = np.array([(f(theta0.at[i].add(h))[0] - f(theta0.at[i].add(-h))[0]) / (2 * h) for i in range(2)])
     assert abs(fd[0]) > 0.5  # d_max drives the clearance here
     np.testing.assert_allclose(grad[0], fd[0], rtol=0.1)
     np.testing.assert_allclose(grad[1], fd[1], rtol=0.3, atol=2e-4)
@@ -359,36 +361,32 @@ def _movers_scene():
                    active=jnp.array([True, True, True]))
 
 
-def test_mfneupan_rollout_matches_the_controller_on_the_same_scans(mfneupan):
-    # the loop's perception state, sensor frame and planner call are MfNeuPAN.step's: replaying
-    # the rollout's scans through the numpy controller gives the same actions (rounding only:
-    # the jitted scan fuses differently, and the closed loop amplifies rounding within ~10 steps)
+def _replay_through_the_controller(mfneupan, env, cfg, scenes, rec, batch, steps):
+    """The loop's perception state, sensor frame and planner call are MfNeuPAN.step's: replaying
+    episode ``batch``'s scans through the numpy controller gives the rollout's actions (rounding
+    only: the jitted, vmapped scan fuses differently, and the closed loop amplifies rounding
+    within ~10 steps, hence a few steps)."""
     from mujoco import mjx
 
-    cfg = M.MjxSceneConfig(num_obstacles=3, steps=5)
-    env = M.make_env(cfg, mfneupan.planner.robot)
-    pcfg, spec = mfneupan.planner.cfg, M.MultiFrameSpec.of(mfneupan)
-    route = np.array([[0, 0, 0], [cfg.route_length, 0, 0]])
-    path = P.make_path(pcfg, route)
-    scene = _movers_scene()
-    rec = jax.jit(lambda s: M.rollout(mfneupan.planner.params, pcfg, env, s, path,
-                                      planner_velocities=False, multiframe=spec))(scene)
-    assert np.all(np.asarray(rec.velocity_count) > 0)
-    mfneupan.set_path(route)
+    scene = jax.tree.map(lambda a: a[batch], scenes)
+    actions, poses = np.asarray(rec.actions[batch]), np.asarray(rec.poses[batch], np.float64)
+    place = jax.jit(lambda d, t: M._place(env, d, M.obstacle_positions(scene, t, cfg.dt)))
+    scan = jax.jit(lambda d, pose: M.lidar_scan(env, d, pose)[:2])
+    mfneupan.set_path(np.array([[0, 0, 0], [cfg.route_length, 0, 0]]))
     mfneupan.reset(np.zeros(3))
     data = mjx.make_data(env.model)
     pose = np.zeros(3)
-    for t in range(cfg.steps):
-        data = M._place(env, data, M.obstacle_positions(scene, t, cfg.dt))
-        pts, hit, _ = M.lidar_scan(env, data, jnp.asarray(pose, jnp.float32))
+    for t in range(steps):
+        data = place(data, t)
+        pts, hit = scan(data, jnp.asarray(pose, jnp.float32))
         pts, hit = np.asarray(pts, np.float64), np.asarray(hit)
         out, diag = mfneupan.step(pose, pts[hit], frame="world")
-        np.testing.assert_allclose(np.asarray(out.action), np.asarray(rec.actions[t]), atol=1e-3)
-        pose = np.asarray(rec.poses[t], np.float64)
-    assert diag["counters"]["n_tracks"] == 3
+        np.testing.assert_allclose(np.asarray(out.action), actions[t], atol=1e-3)
+        pose = poses[t]
+    assert diag["counters"]["n_tracks"] == int(np.asarray(scene.active).sum())
 
 
-def test_mfneupan_rollout_estimates_velocities_and_the_oracle_is_exact(mfneupan):
+def test_mfneupan_rollout_tracks_movers_replays_through_the_controller_and_the_oracle_is_exact(mfneupan):
     cfg = M.MjxSceneConfig(num_obstacles=3, steps=30)
     env = M.make_env(cfg, mfneupan.planner.robot)
     pcfg, spec = mfneupan.planner.cfg, M.MultiFrameSpec.of(mfneupan)
@@ -404,6 +402,7 @@ def test_mfneupan_rollout_estimates_velocities_and_the_oracle_is_exact(mfneupan)
         return jax.jit(jax.vmap(f))(scenes)
 
     rec = run(False)
+    _replay_through_the_controller(mfneupan, env, cfg, scenes, rec, batch=1, steps=5)
     sq, n = np.asarray(rec.velocity_sq_error), np.asarray(rec.velocity_count)
     assert np.all(n[:, :20] > 0)
     # a lone constant-velocity mover: the tracker settles within a second
