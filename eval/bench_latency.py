@@ -20,6 +20,8 @@ an explicit environment setting wins):
                      (``neupan``; ``mfneupan``: perception in the loop): scene-steps per second
   dune_train         training time and validation accuracy of DUNE with configs/train/dune.yaml
   perception_ms / perception_3d_ms   per-frame perception + prediction (100-beam scan / 3-D cloud)
+  settings           the run's sizes and configs, XLA/BLAS flags, and the host: ``cpu`` (model and
+                     SIMD set), ``versions`` (packages), ``cpu_affinity`` (the cores it may use)
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ from mfneupan_jax import planner as planner_lib  # noqa: E402
 from mfneupan_jax.config import from_dict  # noqa: E402
 from mfneupan_jax.dune import DuneConfig, DuneTrainConfig, dune_mu, evaluate_dune, train_dune  # noqa: E402
 from mfneupan_jax.robot import make_robot, rollout, rotation  # noqa: E402
+from mfneupan_jax.sim.irsim_env import cpu_name, versions  # noqa: E402  (IR-SIM itself is not imported)
 
 log = logging.getLogger(__name__)
 
@@ -320,6 +323,10 @@ def main(cfg: DictConfig) -> dict:
         "xla_flags": os.environ.get("XLA_FLAGS"), "openblas_num_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
         "jax": jax.__version__, "backend": jax.default_backend(), "machine": platform.machine(),
         "processor": platform.processor(), "cpu_count": os.cpu_count(),
+        # the host decides the numbers (README *Latency*): model, packages, and the cores the
+        # process may run on (one where it was pinned, e.g. with taskset -c 0)
+        "cpu": cpu_name(), "versions": versions(),
+        "cpu_affinity": sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
     }
     out = raw["out"] or str(pathlib.Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir) / "bench_latency.json")
     out = pathlib.Path(out)
