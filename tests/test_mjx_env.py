@@ -242,7 +242,7 @@ def test_rollout_gradient_matches_finite_differences(dune):
         return M.episode_loss(M.rollout(p, pcfg, env, scene, path), cfg, loss_cfg)[0]
 
     # one compile serves both: the loss values for the central differences come from the same
-    # jitted value_and_grad (compiling jax.jit(loss) too would double the test's cost)
+    # jitted value_and_grad (a separate jax.jit(loss) would add about 15 s of compile)
     f = jax.jit(jax.value_and_grad(loss))
     grad = np.asarray(f(theta0)[1])
     h = 0.01
