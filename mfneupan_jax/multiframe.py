@@ -90,7 +90,8 @@ class MultiFrameConfig:
         the planner (it then moves them by ``t dt v`` at horizon step ``t``: a time-indexed
         constant-velocity prediction of the points themselves); virtual points get zero. On by
         default: it measured best in IR-SIM (see ``configs/planner/mfneupan.yaml``).
-      max_input_points: static padded raw input size of :class:`MfNeuPAN` (more are subsampled).
+      max_input_points: static padded raw input size of :class:`MfNeuPAN` (beyond it the
+        points nearest the sensor inside its bands are kept).
     """
 
     mode: str = "union"
@@ -372,6 +373,31 @@ def _world_to_sensor(cfg: PerceptionConfig, pose, pts) -> np.ndarray:
     return pts.astype(np.float32)
 
 
+def _pad_input(cfg: PerceptionConfig, max_n: int, points, mask, pose, frame: str):
+    """Validates raw input, moves world-frame points to the sensor frame and pads to ``max_n``.
+
+    Beyond ``max_n`` the points nearest the sensor among those inside its range (and, for 3-D
+    clouds, height) band are kept (:func:`perception.pad_points`). Returns
+    ``(points (max_n, D), mask (max_n,), n_dropped, rows kept)``.
+    """
+    pts = np.asarray(points, np.float32)
+    if pts.ndim == 1 and pts.size == 0:
+        pts = pts.reshape(0, 2)
+    if pts.ndim != 2 or pts.shape[1] not in (2, 3):
+        raise ValueError(f"points must have shape (N, 2) or (N, 3), got {pts.shape}")
+    if frame == "world":
+        if pts.shape[1] != 2:
+            raise ValueError("world-frame input must be 2-D points (N, 2)")
+        pts = _world_to_sensor(cfg, pose, pts)
+    with np.errstate(invalid="ignore"):
+        r = np.hypot(pts[:, 0], pts[:, 1])
+        eligible = (r >= cfg.range_min) & (r <= cfg.range_max)
+        if pts.shape[1] == 3:
+            z = pts[:, 2] + cfg.sensor_offset[2]
+            eligible &= (z >= cfg.height_min) & (z <= cfg.height_max)
+    return perception_lib.pad_points(pts, max_n, mask, eligible=eligible, return_rows=True)
+
+
 _perceive_jit = jax.jit(perception_lib.perceive, static_argnums=0)
 
 
@@ -395,9 +421,8 @@ class ShadowPerception:
         """``points (N, 2)`` world frame -> ``(velocity (N, 2), track id (N,))`` per input point."""
         pose = _check_pose(pose)
         pts_w = np.asarray(points, np.float64).reshape(-1, 2)
-        pts, m, _ = perception_lib.pad_points(pts_w, self.max_input_points)
-        self.state, out = _perceive_jit(self.cfg, self.state, _world_to_sensor(self.cfg, pose, pts), m,
-                                        np.asarray(pose, np.float32))
+        pts, m, _, _ = _pad_input(self.cfg, self.max_input_points, pts_w, None, pose, "world")
+        self.state, out = _perceive_jit(self.cfg, self.state, pts, m, np.asarray(pose, np.float32))
         out = jax.tree.map(np.asarray, out)
         diag = {"points": out.points[out.mask], "point_velocities": out.velocities[out.mask],
                 "point_track_ids": out.point_track_id[out.mask]}
@@ -514,7 +539,8 @@ class MfNeuPAN:
             raise ValueError("set_path() must be called before step()")
         if frame not in ("world", "sensor"):
             raise ValueError(f"frame must be 'world' or 'sensor', got {frame!r}")
-        pts, m, n_sub = perception_lib.pad_points(points, self.multiframe_cfg.max_input_points, mask)
+        pts, m, n_sub, rows = _pad_input(self.perception_cfg, self.multiframe_cfg.max_input_points,
+                                         points, mask, pose, frame)
         tv = None
         if true_velocities is not None:
             n_in = np.asarray(points, np.float32).reshape(-1, pts.shape[1]).shape[0]
@@ -523,12 +549,8 @@ class MfNeuPAN:
                 tv_in = tv_in.reshape(0, 2)
             if tv_in.shape != (n_in, 2):
                 raise ValueError(f"true_velocities must have shape ({n_in}, 2), got {tv_in.shape}")
-            # same rows as the points (pad_points subsamples with the same stride)
-            tv, _, _ = perception_lib.pad_points(tv_in, self.multiframe_cfg.max_input_points)
-        if frame == "world":
-            if pts.shape[1] != 2:
-                raise ValueError("world-frame input must be 2-D points (N, 2)")
-            pts = _world_to_sensor(self.perception_cfg, pose, pts)
+            # the same rows as the points
+            tv, _, _ = perception_lib.pad_points(tv_in[rows], self.multiframe_cfg.max_input_points)
         self.n_subsampled_total += n_sub
         if self.planner.state is None:
             self.planner.reset(pose)

@@ -107,6 +107,7 @@ __all__ = [
     "perceive",
     "scan_to_points",
     "pad_points",
+    "nearest_rows",
     "preprocess",
     "gaussian_smooth",
     "dbscan",
@@ -341,17 +342,44 @@ def scan_to_points(ranges, angles, range_max: float, range_min: float = 0.0):
     return pts, ok
 
 
-def pad_points(points, max_n: int, mask=None):
+def nearest_rows(xy, max_n: int, eligible, origin=(0.0, 0.0)) -> np.ndarray:
+    """Rows (ascending) of the points to keep when ``xy: (N, 2)`` holds more than ``max_n``.
+
+    Eligible rows come first, nearest ``origin`` first; ineligible rows (masked out, non-finite,
+    outside the sensor's bands: dropped later anyway) only fill what is left. Every eligible point
+    dropped is at least as far from ``origin`` as every eligible point kept, so far clutter never
+    pushes out a near obstacle. Input order is kept among the rows returned.
+    """
+    xy = np.asarray(xy, np.float64)
+    n = xy.shape[0]
+    if n <= max_n:
+        return np.arange(n)
+    d2 = np.sum((xy - np.asarray(origin, np.float64)[None, :]) ** 2, axis=1)
+    key = np.where(np.asarray(eligible, bool) & np.isfinite(d2), d2, np.inf)
+    # ineligible rows after every eligible one, in input order among themselves
+    order = np.lexsort((np.arange(n), key))
+    return np.sort(order[:max_n])
+
+
+def pad_points(points, max_n: int, mask=None, *, origin=(0.0, 0.0), eligible=None,
+               return_rows: bool = False):
     """User-facing boundary: validates a point array and pads it to a static size ``max_n``.
 
     Args:
       points: ``(N, 2)`` or ``(N, 3)`` array-like (``N`` may be 0).
-      max_n: static padded size; a larger input is subsampled with a uniform stride.
+      max_n: static padded size; beyond it the points nearest ``origin`` are kept
+        (:func:`nearest_rows`), never a uniform stride (which drops near obstacles).
       mask: optional ``(N,)`` bool.
+      origin: ``(x, y)`` the distances are measured from (the sensor: ``(0, 0)`` in the sensor
+        frame; the robot position for world-frame points).
+      eligible: optional ``(N,)`` bool, the rows the pipeline would keep (e.g. inside the height
+        and range bands); default: masked-in finite rows.
+      return_rows: also return the input rows kept (to subsample companion arrays alike).
 
     Returns:
       ``(padded (max_n, D) float32, mask (max_n,) bool, n_subsampled)`` where ``n_subsampled``
-      counts input points dropped to fit ``max_n``.
+      counts input points dropped to fit ``max_n``; with ``return_rows`` a fourth element, the
+      kept rows ``(k,)``.
 
     Raises:
       ValueError: wrong shape.
@@ -365,14 +393,20 @@ def pad_points(points, max_n: int, mask=None):
     if m.shape != (pts.shape[0],):
         raise ValueError(f"mask must have shape ({pts.shape[0]},), got {m.shape}")
     n_sub = 0
+    rows = np.arange(pts.shape[0])
     if pts.shape[0] > max_n:
-        idx = np.linspace(0, pts.shape[0] - 1, max_n).round().astype(np.int64)
+        ok = m & np.all(np.isfinite(pts), axis=1)
+        if eligible is not None:
+            ok &= np.asarray(eligible, bool)
+        rows = nearest_rows(pts[:, :2], max_n, ok, origin)
         n_sub = pts.shape[0] - max_n
-        pts, m = pts[idx], m[idx]
+        pts, m = pts[rows], m[rows]
     out = np.zeros((max_n, pts.shape[1]), np.float32)
     out[: pts.shape[0]] = pts
     om = np.zeros(max_n, bool)
     om[: pts.shape[0]] = m
+    if return_rows:
+        return out, om, n_sub, rows
     return out, om, n_sub
 
 

@@ -186,12 +186,13 @@ class PlannerConfig:
       max_speed: ``[v, w]`` upper bounds; ``-max_speed[1]`` is the lower bound of ``w``.
       max_reverse_speed: lower bound of ``v`` is ``-max_reverse_speed`` (>= 0).
       max_accel: ``[a_v, a_w]``; per-step rate limit ``max_accel * dt``.
-      dune_max_num: ``N_d``, points kept for DUNE (uniform downsampling beyond).
+      dune_max_num: ``N_d``, points kept for DUNE (the ``N_d`` nearest the robot beyond).
       nrmp_max_num: ``K``, points per horizon step in NRMP.
       dune_candidate_factor: ``0`` (default): DUNE runs on all ``N_d`` points of every horizon
         step; ``c > 0``: only on the ``c * K`` nearest by the exact polygon clearance (capped at
         ``N_d``), the same selection at a fraction of the network cost (see step 4 below).
-      max_input_points: ``N``, static padded input size of :class:`Planner` (more are decimated).
+      max_input_points: ``N``, static padded input size of :class:`Planner` (beyond it the
+        ``N`` points nearest the robot are kept).
       iter_num: PAN iterations (static).
       iter_threshold: early stop when the nominal moves less than this (see module docstring).
       pan_early_exit: ``True`` (default): the PAN loop is a ``lax.while_loop`` that skips the
@@ -569,15 +570,21 @@ def _shift_warm(cfg: PlannerConfig, warm: nrmp_lib.NRMPWarm) -> nrmp_lib.NRMPWar
 # --------------------------------------------------------------------------------------------
 
 
-def _downsample(valid, n_keep: int):
-    """Indices ``(n_keep,)`` of at most ``n_keep`` valid entries, uniform in input order."""
-    n = jnp.sum(valid.astype(jnp.int32))
-    rank = jnp.cumsum(valid.astype(jnp.int32)) - 1
-    stride = jnp.maximum(1, (n + n_keep - 1) // n_keep)
-    keep = valid & (rank % stride == 0)
-    score = jnp.where(keep, -rank, jnp.iinfo(jnp.int32).min).astype(jnp.float32)
+def _downsample(valid, n_keep: int, dist2):
+    """Indices ``(n_keep,)`` of the ``n_keep`` valid entries nearest the robot, in input order.
+
+    ``dist2: (N,)`` squared distances to the robot. With at most ``n_keep`` valid entries all are
+    kept; beyond, every dropped point is at least as far as every kept one (a near obstacle is
+    never dropped for far clutter). The mask marks the valid ones among the indices.
+    """
+    n = valid.shape[0]
+    d = jnp.where(valid, dist2, jnp.inf)
+    _, near = lax.top_k(-d, n_keep)
+    sel = jnp.zeros((n,), bool).at[near].set(True) & valid
+    order = jnp.arange(n, dtype=jnp.int32)
+    score = jnp.where(sel, -order, jnp.iinfo(jnp.int32).min).astype(jnp.float32)
     _, idx = lax.top_k(score, n_keep)
-    return idx, keep[idx]
+    return idx, sel[idx]
 
 
 def _to_robot_frame(world, s_bar):
@@ -791,9 +798,9 @@ def step(
     vel = jnp.where(valid[:, None], vel, 0.0)
     pw = jnp.where(valid, pw, 0.0)
 
-    # 1. Downsample to N_d.
+    # 1. Downsample to N_d: the nearest to the robot.
     n_d = min(cfg.dune_max_num, N)
-    idx, d_valid = _downsample(valid, n_d)
+    idx, d_valid = _downsample(valid, n_d, jnp.sum((points - pose[None, :2]) ** 2, axis=-1))
     pts, vel, pw, sidx = points[idx], vel[idx], pw[idx], sidx[idx]
     K = cfg.nrmp_max_num
     k_sel = min(K, n_d)
@@ -1140,7 +1147,8 @@ class Planner:
 
     Inputs are validated here (clear ``ValueError``s), non-finite points are dropped, and the
     points are padded to ``cfg.max_input_points`` so the jitted step never recompiles when their
-    number changes (more points than that are uniformly decimated).
+    number changes. Beyond ``max_input_points`` the points nearest the robot are kept (every
+    dropped point is at least as far as every kept one; the count is in ``n_dropped_total``).
     """
 
     def __init__(
@@ -1170,6 +1178,7 @@ class Planner:
         self.params = PlannerParams(weights=weights or PlannerWeights(), dune=dune)
         self.path: path_lib.RefPath | None = None
         self.state: PlannerState | None = None
+        self.n_dropped_total = 0  # input points beyond max_input_points (farthest dropped)
 
     @property
     def params(self) -> PlannerParams:
@@ -1286,8 +1295,10 @@ class Planner:
         rows = None if keep.all() else np.flatnonzero(keep)
         if (n if rows is None else rows.size) > m:
             base = np.arange(n) if rows is None else rows
-            rows = base[np.linspace(0, base.size - 1, m).round().astype(np.int64)]
-            logger.debug("decimating %d points to max_input_points=%d", base.size, m)
+            d2 = np.sum((pts[base] - pose[None, :2]) ** 2, axis=1)
+            rows = np.sort(base[np.argpartition(d2, m - 1)[:m]])
+            self.n_dropped_total += base.size - m
+            logger.debug("kept the %d nearest of %d points (max_input_points)", m, base.size)
         take = (lambda a: a) if rows is None else (lambda a: a[rows])  # noqa: E731
         pts = take(pts)
         k = pts.shape[0]

@@ -497,6 +497,49 @@ def test_wrong_shapes_raise():
     assert pts.shape == (16, 2) and not m.any() and n_sub == 0
 
 
+def test_pad_points_keeps_the_nearest_eligible():
+    """Beyond max_n: the nearest eligible rows, in input order; ineligible ones only fill up."""
+    rng = np.random.default_rng(0)
+    far = rng.uniform(30, 40, (5000, 2))
+    near = rng.uniform(1, 3, (20, 2))
+    pts = np.concatenate([far[:2500], near, far[2500:]])
+    out, m, n_sub, rows = P.pad_points(pts, 64, return_rows=True)
+    assert n_sub == len(pts) - 64 and m.all() and np.all(np.diff(rows) > 0)
+    assert set(range(2500, 2520)) <= set(rows.tolist())
+    d = np.hypot(*pts.T)
+    assert d[rows].max() <= np.delete(d, rows).min()
+    # masked-out and ineligible rows go last
+    mask = np.ones(len(pts), bool)
+    mask[2500:2510] = False
+    eligible = np.hypot(*pts.T) < 50
+    rows = P.pad_points(pts, 64, mask, eligible=eligible, return_rows=True)[3]
+    assert not set(range(2500, 2510)) & set(rows.tolist())
+    assert set(range(2510, 2520)) <= set(rows.tolist()) and eligible[rows].all()
+    # origin: distances from the robot for world-frame points
+    rows = P.pad_points(pts + 100.0, 64, origin=(100.0, 100.0), return_rows=True)[3]
+    assert set(range(2500, 2520)) <= set(rows.tolist())
+
+
+def test_mfneupan_input_keeps_near_obstacles_of_a_3d_cloud():
+    """A 3-D cloud of near ground returns and far clutter: the obstacle's in-band points survive
+    the input cap (MfNeuPAN's boundary, :func:`multiframe._pad_input`)."""
+    from mfneupan_jax import multiframe as MF
+
+    cfg = P.PerceptionConfig()
+    rng = np.random.default_rng(1)
+    ground = np.c_[rng.uniform(0.5, 3, (4000, 2)), np.full(4000, -0.01)]  # below height_min
+    r, a = rng.uniform(6, 9, 4000), rng.uniform(-np.pi / 2, np.pi / 2, 4000)
+    clutter = np.c_[r * np.cos(a), r * np.sin(a), rng.uniform(0.2, 1.5, 4000)]
+    obstacle = np.c_[np.full(30, 4.0), np.linspace(-1, 1, 30), np.full(30, 0.5)]
+    cloud = np.concatenate([ground, clutter, obstacle])
+    pts, m, n_sub, rows = MF._pad_input(cfg, 128, cloud, None, np.zeros(3), "sensor")
+    assert n_sub == len(cloud) - 128
+    assert set(range(8000, 8030)) <= set(rows.tolist())
+    assert not (rows < 4000).any()  # ground rows are outside the height band
+    with pytest.raises(ValueError, match="world-frame"):
+        MF._pad_input(cfg, 128, cloud, None, np.zeros(3), "world")
+
+
 def test_no_recompile_when_point_count_changes():
     cfg = P.PerceptionConfig()
     f = jax.jit(P.perceive, static_argnums=0)

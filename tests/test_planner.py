@@ -250,6 +250,50 @@ def test_downsampling_and_step_index(params):
     assert np.all(np.isfinite(np.asarray(out.action)))
 
 
+def _wall_and_clutter(n_far=99_950, seed=0):
+    """A 50-point wall 2 m ahead of a robot at the origin, then far clutter 30-40 m away."""
+    wall = np.stack([np.full(50, 2.0), np.linspace(-2.5, 2.5, 50)], 1)
+    rng = np.random.default_rng(seed)
+    r, a = rng.uniform(30, 40, n_far), rng.uniform(-np.pi, np.pi, n_far)
+    far = np.stack([r * np.cos(a), r * np.sin(a)], 1)
+    return wall, far
+
+
+def test_overflow_keeps_the_nearest_points(dune):
+    """Beyond max_input_points the nearest points are kept: a near wall hidden among 99,950 far
+    points gives the action of the wall alone (a uniform stride kept one wall point at most)."""
+    wall, far = _wall_and_clutter()
+    actions = []
+    for pts in (wall, np.concatenate([far[:50_000], wall, far[50_000:]])):
+        planner = pl.Planner(dune=dune)
+        planner.set_path([[10.0, 0.0, 0.0]], pose=[0.0, 0.0, 0.0])
+        out = planner.step([0.0, 0.0, 0.0], pts)
+        actions.append(np.asarray(out.action))
+    assert int(out.stats.num_points) == CFG.max_input_points
+    assert planner.n_dropped_total == len(far) + len(wall) - CFG.max_input_points
+    np.testing.assert_allclose(actions[1], actions[0], atol=1e-5)
+    assert actions[0][0] < 0.5  # the wall slows it down (no free run at the wall)
+
+
+def test_dune_downsampling_keeps_the_nearest(params):
+    """Inside the step, more valid points than dune_max_num: DUNE gets the nearest ones."""
+    wall, far = _wall_and_clutter(n_far=CFG.max_input_points - 50, seed=1)
+    pts = np.concatenate([far, wall])  # the wall last in input order
+    idx, keep = pl._downsample(jnp.ones(len(pts), bool), CFG.dune_max_num,
+                               jnp.asarray(np.sum(pts**2, axis=1)))
+    idx = np.asarray(idx)[np.asarray(keep)]
+    near = np.argsort(np.sum(pts**2, axis=1))[: CFG.dune_max_num]
+    assert set(idx.tolist()) == set(near.tolist()) and np.all(np.diff(idx) > 0)
+    assert set(range(len(far), len(pts))) <= set(idx.tolist())
+    # no more valid points than slots: all of them, in input order, padding after
+    valid = np.zeros(len(pts), bool)
+    valid[::7] = True
+    idx, keep = pl._downsample(jnp.asarray(valid), CFG.dune_max_num, jnp.zeros(len(pts)))
+    n = int(valid.sum())
+    np.testing.assert_array_equal(np.asarray(idx)[:n], np.flatnonzero(valid))
+    assert np.asarray(keep)[:n].all() and not np.asarray(keep)[n:].any()
+
+
 def test_dune_candidates_give_the_full_batch_result(params):
     """DUNE on the ``dune_candidate_factor * K`` nearest points per step (by exact clearance)
     plans like DUNE on all ``N_d`` points (the default): same selection, same NRMP problems."""
