@@ -1,4 +1,4 @@
-# Train DUNE for a robot: `python train/train_dune.py [robot=diff] [train.steps=...] [out_dir=...]`
+# Train DUNE for a robot: `python train/train_dune.py [robot=diff] [train.fit.steps=...] [out_dir=...]`
 defaults:
   - train: dune
   - robot: diff

@@ -45,6 +45,7 @@ from hydra.utils import get_original_cwd  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+from mfneupan_jax import cli  # noqa: E402
 from mfneupan_jax import nrmp as nrmp_lib  # noqa: E402
 from mfneupan_jax import planner as planner_lib  # noqa: E402
 from mfneupan_jax.config import from_dict  # noqa: E402
@@ -305,7 +306,9 @@ def _table(res: dict) -> str:
 
 
 @hydra.main(version_base=None, config_path="../configs", config_name="bench_latency")
+@cli.user_errors
 def main(cfg: DictConfig) -> dict:
+    cli.setup(compilation_cache=False)  # compile times are measured here
     raw = OmegaConf.to_container(cfg, resolve=True)
     planner = planner_lib.Planner.from_dict(raw["planner"], raw["robot"], checkpoint=raw["checkpoint"])
     res = bench_planner(planner, raw["num_points"], raw["repeats"], raw["warmup"])

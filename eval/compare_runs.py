@@ -4,8 +4,8 @@
     python eval/compare_runs.py a=results/suite_np.json b=results/suite_mf.json \
         planner_a=neupan planner_b=mfneupan out=results/compare.json
 
-``a`` and ``b`` are ``eval/run_irsim.py`` JSONs (one world) or ``eval/run_suite.py`` JSONs (cells
-matched by world; ``planner_a`` / ``planner_b`` pick the planner where a suite file holds
+``a`` and ``b`` are ``eval/run_irsim.py`` JSONs (one world), ``eval/run_suite.py`` JSONs or the
+reference's per-seed file ``../shared/anchors/neupan_irsim_seeds.json`` (cells matched by world; ``planner_a`` / ``planner_b`` pick the planner where a suite file holds
 several). For each world it prints success / collision / timeout with Wilson intervals, the
 seeds on which the two runs disagree with the exact McNemar p-value, and the ratio of total path
 lengths on the seeds both complete with a bootstrap interval (``mfneupan_jax.sim.stats``). Writes
@@ -24,6 +24,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import get_original_cwd
 from omegaconf import DictConfig, OmegaConf
 
+from mfneupan_jax import cli
 from mfneupan_jax.sim.irsim_env import world_tag
 from mfneupan_jax.sim.stats import compare_episodes
 
@@ -43,6 +44,13 @@ def load_runs(path: pathlib.Path, planner: str | None) -> dict[str, list]:
     if not path.is_file():
         raise FileNotFoundError(f"no such results file: {path}")
     data = json.loads(path.read_text())
+    if "cells" in data and data["cells"] and "seed" in data["cells"][0]:
+        # the reference's per-seed outcomes (../shared/anchors/neupan_irsim_seeds.json): one cell
+        # per (world, seed) episode
+        out = {}
+        for c in data["cells"]:
+            out.setdefault(str(c["world"]), []).append(c)
+        return out
     if "cells" in data:
         cells = [c for c in data["cells"] if planner is None or c["planner"] == planner]
         if not cells:
@@ -93,6 +101,7 @@ def format_comparison(world: str, name_a: str, name_b: str, r: dict) -> str:
 
 
 @hydra.main(version_base=None, config_path="../configs", config_name="compare_runs")
+@cli.user_errors
 def main(cfg: DictConfig) -> dict:
     raw = OmegaConf.to_container(cfg, resolve=True)
     pa, pb = _abs(str(raw["a"])), _abs(str(raw["b"]))

@@ -21,6 +21,7 @@ import yaml
 from hydra.utils import get_original_cwd
 from omegaconf import DictConfig, OmegaConf
 
+from mfneupan_jax import cli
 from mfneupan_jax.prediction import fit_gmm_from_trajectories
 
 log = logging.getLogger(__name__)
@@ -48,6 +49,7 @@ def _irsim_trajectories(world: pathlib.Path, seeds, steps: int):
 
 
 @hydra.main(version_base=None, config_path="../configs", config_name="fit_gmm")
+@cli.user_errors
 def main(cfg: DictConfig) -> dict:
     c = OmegaConf.to_container(cfg, resolve=True)
     if c["trajectories"]:

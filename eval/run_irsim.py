@@ -34,6 +34,7 @@ from hydra.utils import get_original_cwd  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+from mfneupan_jax import cli  # noqa: E402
 from mfneupan_jax.sim import irsim_env as sim  # noqa: E402
 
 log = logging.getLogger(__name__)
@@ -46,9 +47,13 @@ def _abs(path: str) -> pathlib.Path:
 
 
 @hydra.main(version_base=None, config_path="../configs", config_name="run_irsim")
+@cli.user_errors
 def main(cfg: DictConfig) -> dict:
-    logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)  # "no TPU" notices
+    cli.setup()
     raw = OmegaConf.to_container(cfg, resolve=True)
+    for key, kw in (("episodes", dict(integer=True, minimum=1)), ("seed_start", dict(integer=True, minimum=0)),
+                    ("max_steps", dict(integer=True, minimum=1)), ("arrive_threshold", dict(positive=True))):
+        cli.number(raw, key, **kw)
     choices = HydraConfig.get().runtime.choices
     name = raw["controller"] or choices.get("planner")
     world_arg = str(raw["world"])
@@ -76,10 +81,35 @@ def main(cfg: DictConfig) -> dict:
     )
     seeds = list(range(int(raw["seed_start"]), int(raw["seed_start"]) + int(raw["episodes"])))
 
-    bar = tqdm(total=len(seeds), desc=f"{world_tag}/{name}", unit="ep", disable=not raw["progress_bar"])
+    shadows = raw.get("shadow_perception") or {}
+
+    planner_cfg = sim.with_route_settings(
+        raw["planner"], _abs(raw["route"]) if raw["route"] else None,
+        keep=sim.overridden_keys(HydraConfig.get().overrides.task))
+
+    def make_controller():
+        ctrl = sim.make_controller(name, planner_cfg, raw["robot"])
+        if shadows and not hasattr(ctrl, "add_shadow_perception"):
+            raise ValueError(f"shadow_perception needs a multi-frame planner (planner=mfneupan...), not {name!r}")
+        for sname, overrides in shadows.items():
+            ctrl.add_shadow_perception(sname, overrides)
+        return ctrl
+
+    controller = make_controller()  # config errors surface here, before any episode
+
+    desc = f"{world_tag}/{name}"
+    bar = tqdm(total=len(seeds), desc=f"{desc} (compiling...)", unit="ep", disable=not raw["progress_bar"])
     steps = tqdm(total=settings.max_steps, unit="step", leave=False, disable=not raw["progress_bar"])
+    log.info("compiling the planner (the first step; later runs load it from the compilation cache)")
+    compiled = False
 
     def on_step(t: int) -> None:
+        nonlocal compiled
+        if not compiled:  # the first step compiled: restart the clocks so ETAs exclude it
+            compiled = True
+            bar.set_description(desc)
+            bar.reset()
+            steps.reset()
         steps.update(t - steps.n)
 
     def on_episode(ep: dict) -> None:
@@ -87,19 +117,9 @@ def main(cfg: DictConfig) -> dict:
         bar.set_postfix(seed=ep["seed"], ok=ep["success"], coll=ep["collision"], steps=ep["steps"])
         steps.reset()
 
-    shadows = raw.get("shadow_perception") or {}
-
-    def make_controller():
-        ctrl = sim.make_controller(name, raw["planner"], raw["robot"])
-        if shadows and not hasattr(ctrl, "add_shadow_perception"):
-            raise ValueError(f"shadow_perception needs a multi-frame planner (planner=mfneupan...), not {name!r}")
-        for sname, overrides in shadows.items():
-            ctrl.add_shadow_perception(sname, overrides)
-        return ctrl
-
     report = sim.run_episodes(
         world,
-        make_controller,
+        lambda: controller,
         seeds,
         route,
         settings,
@@ -119,7 +139,7 @@ def main(cfg: DictConfig) -> dict:
         "max_steps": settings.max_steps,
         "arrive_threshold": settings.arrive_threshold,
         "repair_phantom_returns": settings.repair_phantom_returns,
-        "planner": raw["planner"],
+        "planner": planner_cfg,
         "robot": raw["robot"],
         "shadow_perception": shadows or None,
         "versions": sim.versions(),

@@ -27,12 +27,13 @@ from hydra.utils import get_original_cwd  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+from mfneupan_jax import cli  # noqa: E402
 from mfneupan_jax.sim import irsim_env as sim  # noqa: E402
 
 log = logging.getLogger(__name__)
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 PLANNER_DIR = ROOT / "configs" / "planner"
-_BASELINE_MODE = {"neupan": "none", "mfneupan": "none", "neupan_gtvel": "ground_truth"}
+_BASELINE_MODE = {"neupan": "none", "neupan_ref": "none", "mfneupan": "none", "neupan_gtvel": "ground_truth"}
 
 
 def _abs(path: str, base: pathlib.Path) -> pathlib.Path:
@@ -85,8 +86,9 @@ def _fmt(x) -> str:
 
 
 @hydra.main(version_base=None, config_path="../configs", config_name="run_suite")
+@cli.user_errors
 def main(cfg: DictConfig) -> list:
-    logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)
+    cli.setup()
     raw = OmegaConf.to_container(cfg, resolve=True)
     suite = raw["suite"]
     unknown = sorted(set(suite.get("only") or []) - {w["name"] for w in suite["worlds"]})
@@ -112,8 +114,9 @@ def main(cfg: DictConfig) -> list:
         route = sim.load_route(_abs(w["route"], ROOT)) if w.get("route") else None
         seeds = list(range(int(w.get("episodes", 1))))
         bar.set_postfix(world=w["name"], planner=p)
+        pcfg = sim.with_route_settings(planner_cfgs[p], _abs(w["route"], ROOT) if w.get("route") else None)
         report = sim.run_episodes(
-            world, lambda p=p: sim.make_controller(p, planner_cfgs[p], raw["robot"]), seeds, route,
+            world, lambda p=p, pcfg=pcfg: sim.make_controller(p, pcfg, raw["robot"]), seeds, route,
             settings, on_episode=lambda ep: bar.update(1),
         )
         ref = baseline.get((f"{w['name']}/diff", _BASELINE_MODE.get(p, "none"))) if w.get("reference") else None

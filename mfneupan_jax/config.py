@@ -42,7 +42,22 @@ def _convert(tp, value, where: str):
         return float(value)  # hydra sweeps deliver ``rho_1=1`` as int
     if tp is int and isinstance(value, float) and value.is_integer():
         return int(value)
+    _check_type(tp, value, where)
     return _freeze(value)
+
+
+_SCALARS = {float: "a number", int: "an integer", bool: "true or false", str: "a string"}
+
+
+def _check_type(tp, value, where: str) -> None:
+    """A scalar field given a value of another kind (``length=abc``) fails here, naming the key."""
+    if tp not in _SCALARS:
+        return
+    ok = isinstance(value, tp) and not (tp is not bool and isinstance(value, bool))
+    if tp is float:
+        ok = ok or (isinstance(value, int) and not isinstance(value, bool))
+    if not ok:
+        raise ConfigError(f"{where}: expected {_SCALARS[tp]}, got {value!r}")
 
 
 def _freeze(value):

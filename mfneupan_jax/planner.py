@@ -18,8 +18,8 @@ points per horizon step given to NRMP, ``E`` robot edges.
 One control step (:func:`step`)
 -------------------------------
 1. *Inputs*: non-finite points (or velocities, weights) are masked out and zeroed before any
-   arithmetic. If more than ``N_d`` points are valid, every ``ceil(n / N_d)``-th valid point (in
-   input order, i.e. lidar angle order) is kept: uniform downsampling to at most ``N_d``.
+   arithmetic. If more than ``N_d`` points are valid, the ``N_d`` nearest the robot are kept (in
+   input order); every point dropped is at least as far as every point kept.
 2. *Reference* (:mod:`mfneupan_jax.path`): progress along the route, ``s_ref``, ``v_ref`` (which
    ramps to 0 at the route end, negative when the end lies behind), shifted sideways where the
    route ahead is blocked (*Detour*).
@@ -236,6 +236,11 @@ class PlannerConfig:
       heading_sensitivity: also pass NRMP ``lam_th = d(estimate)/d(th)`` (when its problem has
         that field), so the obstacle rows see that turning moves the robot's edges; without it an
         obstacle within the span of the flat front is a local minimum (see module docstring).
+      stall_policy: ``False`` turns the stall policy (restarts, margin relaxation, detour,
+        line-of-sight headings) off: the reference has none.
+      stop_policy: without the guard, what happens in danger: ``"escape"`` (default, the escape
+        candidates of "Stop / escape policy") or ``"stop"``, the reference's rule: command
+        exactly ``[0, 0]`` while the current clearance is below ``collision_threshold``.
     """
 
     receding: int = 10
@@ -298,6 +303,8 @@ class PlannerConfig:
     stall_break_steps: int = 10
     stall_break_radius: float = 5.0
     stall_break_static_speed: float = 0.3
+    stall_policy: bool = True
+    stop_policy: str = "escape"
 
     def __post_init__(self):
         if self.receding < 1 or self.step_time <= 0:
@@ -322,6 +329,8 @@ class PlannerConfig:
             raise ValueError(f"ref_speed_margin must be >= 0 or None, got {self.ref_speed_margin}")
         if self.stall_speed < 0 or self.stall_time < 0 or self.stall_relax_time <= 0:
             raise ValueError("stall_speed, stall_time must be >= 0 and stall_relax_time > 0")
+        if self.stop_policy not in ("escape", "stop"):
+            raise ValueError(f"stop_policy must be 'escape' or 'stop', got {self.stop_policy!r}")
         if self.detour_max_offset < 0 or self.detour_step <= 0 or self.detour_clearance < 0:
             raise ValueError("detour_max_offset, detour_clearance must be >= 0, detour_step > 0")
         if self.los_lookahead <= 0:
@@ -809,7 +818,7 @@ def step(
     # module docstring); the reference shifted sideways where the route is blocked ("Detour").
     ref = _reference(cfg, state.path, pose, state.progress)
     rate = (ref.progress - state.progress) / dt
-    stalled = (rate < cfg.stall_speed) & (ref.remaining > cfg.approach_radius)
+    stalled = (rate < cfg.stall_speed) & (ref.remaining > cfg.approach_radius) & cfg.stall_policy
     period = max(1, round(cfg.stall_time / dt))
     cap = period + max(1, round(cfg.stall_relax_time / dt))
     stall = jnp.clip(state.stall + jnp.where(stalled, 1, -1), 0, cap).astype(jnp.int32)
@@ -1046,6 +1055,9 @@ def step(
             choice = jnp.where(ok, 0, best)
             return cands[choice], choice > 0, choice == cands.shape[0] - 1
 
+        if cfg.stop_policy == "stop":  # the reference's rule: zero below the threshold, now
+            danger = min_distance < thr
+            escape = lambda a: (jnp.zeros_like(a), jnp.array(False), jnp.array(True))  # noqa: E731
         action, escaped, stop_now = lax.cond(
             danger & ~is_arrived, escape, lambda a: (a, jnp.array(False), jnp.array(False)),
             action
@@ -1132,6 +1144,11 @@ def _robot_from_dict(robot_cfg: Mapping[str, Any]) -> Robot:
     unknown = sorted(set(robot_cfg) - set(_ROBOT_KEYS))
     if unknown:
         raise ConfigError(f"robot: unknown key(s) {unknown}; valid keys are {list(_ROBOT_KEYS)}")
+    for k in _ROBOT_KEYS:
+        v = robot_cfg.get(k)
+        flat = np.ravel(np.asarray(v, dtype=object)) if v is not None else []
+        if not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in flat):
+            raise ConfigError(f"robot.{k}: expected numbers, got {v!r}")
     return make_robot(**{k: robot_cfg.get(k) for k in _ROBOT_KEYS})
 
 

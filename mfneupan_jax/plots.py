@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Rectangle
 
 from mfneupan_jax.sim.stats import outcome
@@ -31,9 +32,10 @@ def _legend_handles():
 def episodes_figure(report: Mapping[str, Any], title: str = "") -> Figure:
     """Trajectories and per-seed path lengths of a ``run_irsim`` report.
 
-    Left: the obstacles at the start (outlines; filled grey for static ones), the route
-    (dashed), and each episode's robot path coloured by outcome, with an ``x`` where IR-SIM first
-    flagged a collision. Needs episodes recorded with ``record_trajectory`` (``trajectory``, ``route``,
+    Left: the obstacles at the start (outlines for moving ones, filled grey for static ones), the
+    route (dashed black), and each episode's robot path coloured by outcome (line styles cycle so
+    that overlapping paths stay apart), labelled with its seed at its end (up to 40 episodes),
+    with an ``x`` where IR-SIM first flagged a collision; the legend explains each marker. Needs episodes recorded with ``record_trajectory`` (``trajectory``, ``route``,
     ``obstacles``); episodes without them are left out of this panel. Right: path length per
     seed, coloured by outcome.
     """
@@ -58,23 +60,32 @@ def episodes_figure(report: Mapping[str, Any], title: str = "") -> Figure:
             r = np.asarray(e["route"], float)
             ax.plot(r[:, 0], r[:, 1], "k--", lw=1.0, label="route")
             drawn_route = True
-    for e in eps:
-        if e.get("trajectory") is None:
-            continue
+    drawn = [e for e in eps if e.get("trajectory") is not None]
+    styles = ("-", "--", "-.", ":")
+    for i, e in enumerate(drawn):
         tr = np.asarray(e["trajectory"], float)
         c = OUTCOME_COLORS[outcome(e)]
-        ax.plot(tr[:, 0], tr[:, 1], color=c, lw=1.2, alpha=0.85)
+        ax.plot(tr[:, 0], tr[:, 1], color=c, lw=1.2, alpha=0.85, ls=styles[i % len(styles)])
         ax.plot(tr[0, 0], tr[0, 1], "o", color="k", ms=3)
+        k = len(tr) - 1
         if e["collision"]:
             # trajectory[k] is the pose after k steps; collision_step is when IR-SIM flagged it
             k = e.get("collision_step")
             k = len(tr) - 1 if k is None else min(int(k), len(tr) - 1)
             ax.plot(tr[k, 0], tr[k, 1], "x", color="tab:red", ms=9, mew=2)
+        if len(drawn) <= 40:  # the seed at the path's end (or its collision)
+            ax.annotate(str(e["seed"]), tr[k, :2], xytext=(3, 3), textcoords="offset points",
+                        fontsize=7, color=c)
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_title("robot paths" + ("" if map_seed is None else f" (obstacles of seed {map_seed} at the start)"))
-    ax.legend(handles=_legend_handles() + ax.get_legend_handles_labels()[0], fontsize=8, loc="best")
+    markers = [Line2D([], [], color="k", marker="o", ls="", ms=3, label="start"),
+               Line2D([], [], color="tab:red", marker="x", ls="", ms=8, mew=2, label="collision"),
+               Patch(color="0.55", label="static obstacle"),
+               Patch(facecolor="none", edgecolor="0.65", label="moving obstacle (at start)")]
+    ax.legend(handles=_legend_handles() + ax.get_legend_handles_labels()[0] + markers, fontsize=7,
+              loc="best")
 
     seeds = [int(e["seed"]) for e in eps]
     lengths = [float(e["path_length_m"]) for e in eps]
@@ -102,12 +113,14 @@ def training_figure(history: Sequence[Mapping[str, float]], title: str = "DUNE t
     if not history:
         raise ValueError("training_figure: empty history")
     steps = np.asarray([h["step"] for h in history], float)
+    marker = "o" if len(history) < 30 else None  # a run shorter than log_every has one record
     fig = Figure(figsize=(8, 4.5), layout="constrained")
     ax = fig.subplots()
     for key in ("loss", "mu", "dist", "lam", "obj"):
         if key in history[0]:
             y = np.abs(np.asarray([h[key] for h in history], float))
-            ax.plot(steps, np.maximum(y, 1e-12), lw=1.5 if key == "loss" else 1.0, label=key)
+            ax.plot(steps, np.maximum(y, 1e-12), lw=1.5 if key == "loss" else 1.0, label=key,
+                    marker=marker)
     ax.set_yscale("log")
     ax.set_xlabel("step")
     ax.set_ylabel("loss term")
@@ -115,7 +128,7 @@ def training_figure(history: Sequence[Mapping[str, float]], title: str = "DUNE t
     ax.legend(fontsize=8, loc="upper right")
     if "lr" in history[0]:
         lx = ax.twinx()
-        lx.plot(steps, [h["lr"] for h in history], color="0.4", ls=":", label="lr")
+        lx.plot(steps, [h["lr"] for h in history], color="0.4", ls=":", label="lr", marker=marker)
         lx.set_ylabel("learning rate (dotted)")
     ax.set_title(title)
     return fig
@@ -166,11 +179,13 @@ def comparison_figure(result: Mapping[str, Any], name_a: str = "a", name_b: str 
 
 
 def tuning_figure(history: Sequence[Mapping[str, Any]], names: Sequence[str],
-                  title: str = "Weight tuning") -> Figure:
+                  title: str = "Weight tuning", final: Mapping[str, float] | None = None) -> Figure:
     """Loss (with the perturbed losses' spread) and each tuned weight per iteration.
 
     ``history`` rows are ``tune_weights`` iterations: ``iteration``, ``loss``, ``loss_min``,
     ``loss_max`` and one entry per name in ``names`` (the weight before that iteration's update).
+    ``final``: the weights after the last update, drawn one iteration later (a star), so that a
+    one-iteration run still shows where the weights went.
     """
     it = np.array([h["iteration"] for h in history])
     fig = Figure(figsize=(4.2 * (1 + len(names)), 3.6), layout="constrained")
@@ -183,7 +198,13 @@ def tuning_figure(history: Sequence[Mapping[str, Any]], names: Sequence[str],
     ax.set_ylabel("loss")
     ax.legend(fontsize=8)
     for bx, name in zip(axes[1:], names):
-        bx.plot(it, [h[name] for h in history], "o-", color="tab:purple")
+        w_it, w = list(it), [h[name] for h in history]
+        if final is not None and name in final:
+            w_it.append((it[-1] + 1) if len(it) else 0)
+            w.append(final[name])
+            bx.plot(w_it[-1], w[-1], "*", color="tab:purple", ms=12, label="final")
+            bx.legend(fontsize=8)
+        bx.plot(w_it, w, "o-", color="tab:purple")
         bx.set_yscale("log")
         bx.set_xlabel("iteration")
         bx.set_title(name)

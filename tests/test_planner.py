@@ -294,6 +294,30 @@ def test_dune_downsampling_keeps_the_nearest(params):
     assert np.asarray(keep)[:n].all() and not np.asarray(keep)[n:].any()
 
 
+def test_reference_stop_rule_and_no_stall_policy(dune):
+    """planner=neupan_ref's rules: exactly [0, 0] while the clearance is below
+    collision_threshold (the escape policy moves instead); no stall counter without the policy."""
+    wall = np.stack([np.full(40, 0.85), np.linspace(-2, 2, 40)], 1)  # 5 cm off the front edge
+    acts = {}
+    for policy in ("stop", "escape"):
+        planner = pl.Planner(pl.PlannerConfig(stop_policy=policy, stall_policy=policy == "escape"),
+                             dune=dune)
+        planner.set_path([[10.0, 0.0, 0.0]], pose=[0.0, 0.0, 0.0])
+        outs = [planner.step([0.0, 0.0, 0.0], wall) for _ in range(15)]
+        acts[policy] = np.asarray(outs[-1].action)
+        assert bool(outs[-1].stats.danger)
+    np.testing.assert_array_equal(acts["stop"], [0.0, 0.0])
+    assert bool(outs[-1].stopped) is False and np.any(acts["escape"] != 0.0)
+    assert int(outs[-1].stats.stall) > 0  # the escape planner (stall policy on) counts the stall
+    planner = pl.Planner(pl.PlannerConfig(stop_policy="stop", stall_policy=False), dune=dune)
+    planner.set_path([[10.0, 0.0, 0.0]], pose=[0.0, 0.0, 0.0])
+    for _ in range(15):
+        out = planner.step([0.0, 0.0, 0.0], wall)
+    assert int(out.stats.stall) == 0 and bool(out.stopped)
+    with pytest.raises(ValueError, match="stop_policy"):
+        pl.PlannerConfig(stop_policy="freeze")
+
+
 def test_dune_candidates_give_the_full_batch_result(params):
     """DUNE on the ``dune_candidate_factor * K`` nearest points per step (by exact clearance)
     plans like DUNE on all ``N_d`` points (the default): same selection, same NRMP problems."""

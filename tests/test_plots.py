@@ -25,9 +25,16 @@ def test_episodes_figure_draws_each_path_in_its_outcome_colour(tmp_path):
     summary = {"episodes": 4, "success": 2, "collision": 1, "timeout": 1, "success_rate_ci95": [0.15, 0.85]}
     fig = episodes_figure({"episodes": eps, "summary": summary})
     ax, bx = fig.axes[:2]
-    colours = [ln.get_color() for ln in ax.lines if ln.get_linestyle() == "-" and ln.get_marker() in ("None", "")]
-    # the moving obstacle's outline (grey), then one path per recorded episode
-    assert colours[-3:] == [OUTCOME_COLORS["success"], OUTCOME_COLORS["collision"], OUTCOME_COLORS["timeout"]]
+    paths = [ln for ln in ax.lines if ln.get_color() in OUTCOME_COLORS.values()
+             and ln.get_marker() in ("None", "")]
+    # one path per recorded episode, in its outcome's colour, line styles apart
+    assert [ln.get_color() for ln in paths] == [
+        OUTCOME_COLORS["success"], OUTCOME_COLORS["collision"], OUTCOME_COLORS["timeout"]]
+    assert len({ln.get_linestyle() for ln in paths}) == 3
+    # each path is labelled with its seed; the legend explains the markers
+    assert sorted(t.get_text() for t in ax.texts) == ["0", "1", "2"]
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert {"start", "collision", "static obstacle", "moving obstacle (at start)", "route"} <= set(labels)
     (mark,) = [ln for ln in ax.lines if ln.get_marker() == "x"]  # where the collision was flagged
     np.testing.assert_allclose([mark.get_xdata()[0], mark.get_ydata()[0]], [4.0 * 0.4, 1.0])
     assert len(ax.patches) == 1  # the static obstacle, filled
@@ -47,6 +54,20 @@ def test_training_figure_curves_and_bad_input():
     assert ax.get_yscale() == "log" and len(fig.axes) == 2  # the learning-rate twin axis
     with pytest.raises(ValueError, match="empty"):
         training_figure([])
+    # a run shorter than log_every logs one record: it is drawn as a point, not an empty line
+    fig = training_figure(hist[:1])
+    assert all(ln.get_marker() == "o" for ln in fig.axes[0].lines)
+
+
+def test_tuning_figure_shows_the_final_weights_after_one_iteration():
+    from mfneupan_jax.plots import tuning_figure
+
+    hist = [{"iteration": 0, "loss": 1.0, "loss_min": 0.9, "loss_max": 1.1, "rho_1": 400.0}]
+    fig = tuning_figure(hist, ["rho_1"], final={"rho_1": 450.0})
+    ax = fig.axes[1]
+    xs = np.concatenate([ln.get_xdata() for ln in ax.lines])
+    ys = np.concatenate([ln.get_ydata() for ln in ax.lines])
+    assert 450.0 in ys and 1 in xs  # the weight after the update, one iteration on
 
 
 def test_comparison_figure_outcome_grid_and_path_scatter(tmp_path):

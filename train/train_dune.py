@@ -25,6 +25,7 @@ from hydra.utils import get_original_cwd  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+from mfneupan_jax import cli  # noqa: E402
 from mfneupan_jax.config import from_dict, to_dict  # noqa: E402
 from mfneupan_jax.dune import DuneConfig, DuneTrainConfig, evaluate_dune, save_dune, train_dune  # noqa: E402
 from mfneupan_jax.robot import make_robot  # noqa: E402
@@ -41,7 +42,9 @@ _TABLE_KEYS = [
 
 
 @hydra.main(version_base=None, config_path="../configs", config_name="train_dune")
+@cli.user_errors
 def main(cfg: DictConfig) -> dict:
+    cli.setup()
     raw = OmegaConf.to_container(cfg, resolve=True)
     net_cfg = from_dict(DuneConfig, raw["train"]["net"])
     fit_cfg = from_dict(DuneTrainConfig, raw["train"]["fit"])

@@ -46,6 +46,7 @@ from hydra.utils import get_original_cwd  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+from mfneupan_jax import cli  # noqa: E402
 from mfneupan_jax.config import from_dict, to_dict  # noqa: E402
 from mfneupan_jax.multiframe import MfNeuPAN  # noqa: E402
 from mfneupan_jax.planner import Planner, make_path  # noqa: E402
@@ -92,7 +93,9 @@ def _table(before: dict, after: dict) -> str:
 
 
 @hydra.main(version_base=None, config_path="../configs", config_name="tune_weights")
+@cli.user_errors
 def main(cfg: DictConfig) -> dict:
+    cli.setup()
     raw = OmegaConf.to_container(cfg, resolve=True)
     planner_raw = dict(raw["planner"])
     planner_raw["pan_early_exit"] = False  # the rollouts are vmapped; a fixed loop costs the same
@@ -217,8 +220,8 @@ def main(cfg: DictConfig) -> dict:
     if raw["plot"]:
         from mfneupan_jax.plots import tuning_figure  # noqa: PLC0415
 
-        tuning_figure(history, names, title=f"Tuning {', '.join(names)} ({pcfg.ref_speed} m/s route)"
-                      ).savefig(out_dir / "tune_weights.png", dpi=110)
+        tuning_figure(history, names, title=f"Tuning {', '.join(names)} ({pcfg.ref_speed} m/s route)",
+                      final=tuned).savefig(out_dir / "tune_weights.png", dpi=110)
     if run is not None:
         run.log({f"held_out/before_{k}": v for k, v in before.items() if v is not None}
                 | {f"held_out/after_{k}": v for k, v in after.items() if v is not None})

@@ -69,6 +69,9 @@ __all__ = [
     "Route",
     "load_route",
     "build_route",
+    "route_planner_settings",
+    "with_route_settings",
+    "overridden_keys",
     "resolve_world",
     "world_tag",
     "with_lidar",
@@ -194,7 +197,9 @@ def make_controller(name: str, cfg: Mapping[str, Any], robot_cfg: Mapping[str, A
                 f"imported: {e}"
             ) from e
         CONTROLLERS[name] = factory
-    return factory(dict(cfg), None if robot_cfg is None else dict(robot_cfg))
+    cfg = dict(cfg)
+    cfg.pop("from_route", None)  # consumed by with_route_settings
+    return factory(cfg, None if robot_cfg is None else dict(robot_cfg))
 
 
 class PlannerController:
@@ -252,6 +257,8 @@ def _neupan_gtvel_factory(cfg, robot_cfg):
 
 register_controller("neupan", _neupan_factory)
 register_controller("neupan_gtvel", _neupan_gtvel_factory)
+# the reference NeuPAN's behaviour (planner/neupan_ref.yaml), the faithful single-frame baseline
+register_controller("neupan_ref", _neupan_factory)
 # perception + prediction + planner from raw points (issue 3), imported on first use
 register_controller("mfneupan", "mfneupan_jax.multiframe:irsim_controller")
 register_controller("mfneupan_gtvel", "mfneupan_jax.multiframe:irsim_oracle_controller")
@@ -317,6 +324,82 @@ def load_route(path: str | os.PathLike) -> Route:
         curve_style=str(ipath.get("curve_style", "line")),
         min_radius=float(ipath.get("min_radius", 4.0)),
     )
+
+
+# reference planner YAML (section, key) -> (PlannerConfig key or "weights.<name>")
+_ROUTE_SETTINGS = {
+    (None, "receding"): "receding",
+    (None, "step_time"): "step_time",
+    (None, "ref_speed"): "ref_speed",
+    (None, "collision_threshold"): "collision_threshold",
+    ("robot", "max_acce"): "max_accel",
+    ("pan", "iter_num"): "iter_num",
+    ("pan", "dune_max_num"): "dune_max_num",
+    ("pan", "nrmp_max_num"): "nrmp_max_num",
+    ("pan", "iter_threshold"): "iter_threshold",
+    ("ipath", "arrive_threshold"): "arrive_threshold",
+    ("adjust", "q_s"): "weights.q_s",
+    ("adjust", "p_u"): "weights.p_u",
+    ("adjust", "eta"): "weights.eta",
+    ("adjust", "d_max"): "weights.d_max",
+    ("adjust", "d_min"): "weights.d_min",
+    ("adjust", "bk"): "weights.bk",
+    ("adjust", "ro_obs"): "weights.rho_1",
+}
+
+
+def route_planner_settings(path: str | os.PathLike) -> dict:
+    """The planner settings of a reference planner YAML (``reference_planner.yaml``): its MPC,
+    PAN and robot limits and its ``adjust`` weights, as overrides of a planner config.
+
+    ``robot.max_speed [v, w]`` sets ``max_speed``, ``max_reverse_speed = v`` (the reference's
+    speed box is symmetric) and ``w_clip = w``. Keys the file does not set are left out.
+    """
+    with open(path) as f:
+        data = yaml.safe_load(f) or {}
+    out: dict = {}
+    for (section, key), target in _ROUTE_SETTINGS.items():
+        src = data if section is None else (data.get(section) or {})
+        if key not in src or src[key] is None:
+            continue
+        value = src[key]
+        value = [float(x) for x in value] if isinstance(value, (list, tuple)) else value
+        if target.startswith("weights."):
+            out.setdefault("weights", {})[target.split(".", 1)[1]] = float(value)
+        else:
+            out[target] = value
+    speed = (data.get("robot") or {}).get("max_speed")
+    if speed is not None:
+        v, w = (float(x) for x in speed)
+        out.update(max_speed=[v, w], max_reverse_speed=v, w_clip=w)
+    return out
+
+
+def with_route_settings(planner_cfg: Mapping[str, Any], route_path, keep=()) -> dict:
+    """``planner_cfg`` with the reference planner YAML's settings merged in when it asks for them
+    (``from_route: true``, e.g. ``planner=neupan_ref``) and a route file is given; the key
+    ``from_route`` itself is removed. Keys in ``keep`` (``"ref_speed"``, ``"weights.eta"``: those
+    set on the command line) keep the config's value."""
+    cfg = dict(planner_cfg)
+    if not cfg.pop("from_route", False) or route_path is None:
+        return cfg
+    extra = route_planner_settings(route_path)
+    keep = set(keep)
+    weights = dict(cfg.get("weights") or {})
+    weights.update({k: v for k, v in extra.pop("weights", {}).items() if f"weights.{k}" not in keep})
+    cfg.update({k: v for k, v in extra.items() if k not in keep})
+    return {**cfg, "weights": weights}
+
+
+def overridden_keys(overrides, group: str = "planner") -> set[str]:
+    """Keys of ``group`` set by hydra command-line overrides (``planner.weights.eta=20`` ->
+    ``"weights.eta"``), for :func:`with_route_settings`."""
+    out = set()
+    for o in overrides:
+        key = str(o).split("=", 1)[0].lstrip("+~")
+        if key.startswith(group + "."):
+            out.add(key[len(group) + 1:])
+    return out
 
 
 def build_route(start: np.ndarray, goal: np.ndarray | None, route: Route | None) -> Route:

@@ -250,6 +250,17 @@ def _mjcf(cfg: MjxSceneConfig, robot: Robot) -> str:
 </mujoco>"""
 
 
+def _mjx():
+    """``mujoco.mjx``, imported without its "Failed to import warp" prints (the optional GPU
+    backend, absent on CPU installs)."""
+    import contextlib  # noqa: PLC0415
+    import io  # noqa: PLC0415
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        from mujoco import mjx  # noqa: PLC0415
+    return mjx
+
+
 def build_model(cfg: MjxSceneConfig, robot: Robot):
     """The C MuJoCo model (``mujoco.MjModel``) of the scene; see the module docstring."""
     import mujoco
@@ -260,7 +271,7 @@ def build_model(cfg: MjxSceneConfig, robot: Robot):
 def make_env(cfg: MjxSceneConfig, robot: Robot) -> MjxEnv:
     """Builds the model and puts it on the device (``mjx.put_model``)."""
     import mujoco
-    from mujoco import mjx
+    mjx = _mjx()
 
     m = build_model(cfg, robot)
     body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "robot")
@@ -352,7 +363,7 @@ def _mjx_numerics():
 
 def _place(env: MjxEnv, data, centres):
     """``data`` with the obstacles' mocap positions set and the kinematics recomputed."""
-    from mujoco import mjx
+    mjx = _mjx()
 
     z = jnp.zeros(centres.shape[:-1] + (1,), centres.dtype)
     data = data.replace(mocap_pos=jnp.concatenate([centres, z], -1))
@@ -367,7 +378,7 @@ def lidar_scan(env: MjxEnv, data, pose):
       ``(points (B, 2), hit (B,) bool, obstacle (B,) int)``: world points, which beams returned,
       and the obstacle index each returning beam hit (``-1`` for none).
     """
-    from mujoco import mjx
+    mjx = _mjx()
 
     cfg = env.cfg
     ang = pose[2] + jnp.asarray(cfg.beam_angles, pose.dtype)
@@ -458,7 +469,7 @@ def rollout(
       multiframe: run MfNeuPAN (perception, prediction and the multi-frame set in the loop,
         module docstring) with these settings; ``None``: the single-frame planner.
     """
-    from mujoco import mjx
+    mjx = _mjx()
 
     cfg = env.cfg
     if abs(planner_cfg.step_time - cfg.dt) > 1e-9:

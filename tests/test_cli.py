@@ -1,0 +1,96 @@
+"""Entry-point behaviour users meet first: one-line errors naming the key, quiet start-up, the
+persistent compilation cache, and the route settings of the faithful NeuPAN baseline."""
+
+import importlib.util
+import json
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+from mfneupan_jax import cli
+from mfneupan_jax.config import ConfigError, from_dict
+from mfneupan_jax.planner import PlannerConfig
+from mfneupan_jax.sim import irsim_env as sim
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+ANCHORS = ROOT.parent / "shared" / "anchors"
+
+
+def _run(script, *args, cwd):
+    return subprocess.run([sys.executable, str(ROOT / script), *args, f"hydra.run.dir={cwd}/h"],
+                          capture_output=True, text=True, cwd=cwd)
+
+
+@pytest.mark.parametrize("args, key", [
+    (["episodes=-1"], "episodes=-1"),
+    (["max_steps=0"], "max_steps=0"),
+    (["robot.length=abc"], "robot.length"),
+    (["planner.ref_speed=fast"], "ref_speed"),
+])
+def test_run_irsim_bad_values_fail_with_one_line(tmp_path, args, key):
+    res = _run("eval/run_irsim.py", *args, "progress_bar=false", cwd=tmp_path)
+    assert res.returncode == 2, res.stderr
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert lines[-1].startswith("error: ") and key in lines[-1]
+    assert "Traceback" not in res.stderr
+    assert not list(tmp_path.rglob("*.json"))  # nothing written
+
+
+def test_config_scalars_are_type_checked():
+    with pytest.raises(ConfigError, match=r"ref_speed: expected a number, got 'abc'"):
+        from_dict(PlannerConfig, {"ref_speed": "abc"})
+    with pytest.raises(ConfigError, match=r"iter_num: expected an integer"):
+        from_dict(PlannerConfig, {"iter_num": 2.5})
+    with pytest.raises(ConfigError, match=r"pan_early_exit: expected true or false"):
+        from_dict(PlannerConfig, {"pan_early_exit": "yes"})
+    assert from_dict(PlannerConfig, {"ref_speed": 3, "iter_num": 2.0}).iter_num == 2
+    with pytest.raises(cli.UserError, match=r"episodes=0: expected an integer >= 1"):
+        cli.number({"episodes": 0}, "episodes", integer=True, minimum=1)
+    assert cli.number({"a": {"b": 0.5}}, "a.b", positive=True) == 0.5
+
+
+def test_mjx_import_prints_nothing():
+    res = subprocess.run([sys.executable, "-c", "from mfneupan_jax.sim import mjx_env; mjx_env._mjx()"],
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert "warp" not in res.stdout + res.stderr
+
+
+def test_compilation_cache_dir(monkeypatch, tmp_path):
+    monkeypatch.setenv("MFNEUPAN_JAX_CACHE", str(tmp_path / "c"))
+    assert cli.cache_dir() == tmp_path / "c"
+    monkeypatch.setenv("MFNEUPAN_JAX_CACHE", "off")
+    assert cli.cache_dir() is None
+    monkeypatch.delenv("MFNEUPAN_JAX_CACHE")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert cli.cache_dir() == tmp_path / "mfneupan_jax" / "xla"
+
+
+def test_route_settings_of_the_reference_planner_file():
+    route = ANCHORS / "irsim_worlds" / "dyna_non_obs" / "reference_planner.yaml"
+    s = sim.route_planner_settings(route)
+    assert s["weights"] == {"q_s": 0.5, "p_u": 1.0, "eta": 15.0, "d_max": 1.0, "d_min": 0.1, "bk": 1.0}
+    assert s["max_speed"] == [8.0, 3.0] and s["max_reverse_speed"] == 8.0 and s["w_clip"] == 3.0
+    assert s["ref_speed"] == 4 and s["receding"] == 10 and s["dune_max_num"] == 100
+    base = {"from_route": True, "ref_speed": 2.0, "weights": {"q_s": 0.4, "rho_1": 400.0}}
+    merged = sim.with_route_settings(base, route)
+    assert "from_route" not in merged and merged["ref_speed"] == 4
+    assert merged["weights"]["q_s"] == 0.5 and merged["weights"]["rho_1"] == 400.0
+    # command-line overrides win over the file; no from_route or no route: unchanged
+    kept = sim.with_route_settings(base, route, keep=sim.overridden_keys(
+        ["planner.ref_speed=2.0", "+planner.weights.q_s=0.4", "episodes=3"]))
+    assert kept["ref_speed"] == 2.0 and kept["weights"]["q_s"] == 0.4
+    assert sim.with_route_settings({"ref_speed": 2.0}, route) == {"ref_speed": 2.0}
+    assert sim.with_route_settings(base, None)["ref_speed"] == 2.0
+
+
+def test_compare_runs_reads_the_reference_per_seed_file():
+    spec = importlib.util.spec_from_file_location("compare_runs", ROOT / "eval" / "compare_runs.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    runs = mod.load_runs(ANCHORS / "neupan_irsim_seeds.json", None)
+    assert len(runs["dyna_non_obs"]) == 100
+    assert sum(e["success"] for e in runs["dyna_non_obs"]) == 79
+    assert json.loads((ANCHORS / "neupan_irsim_seeds.json").read_text())["cells"][0]["world"]
