@@ -9,8 +9,8 @@ out: null            # JSON path; default <hydra run dir>/bench_latency.json
 checkpoint: null     # DUNE checkpoint directory; null = the shipped default
 num_points: 100      # obstacle points per step
 repeats: 300         # timed calls per measurement (after warm-up)
-warmup: 20
-batches: [1, 64, 512]
+warmup: 20           # untimed calls before each measurement
+batches: [1, 64, 512]  # vmapped throughput batch sizes
 batch_repeats: 10    # timed calls per throughput batch size
 mjx_batches: [1, 16]  # batched MJX closed-loop rollouts (mfneupan_jax.sim.mjx_env); [] skips them
 mjx_steps: 50         # control steps per rollout

@@ -3,6 +3,8 @@ a: ???              # run_irsim.py or run_suite.py JSON (relative to where you l
 b: ???
 planner_a: null     # the planner's cells, where a suite file holds several planners
 planner_b: null
+name_a: null        # column names in the Markdown table (default: the file names)
+name_b: null
 confidence: 0.95    # Wilson and bootstrap interval level
 bootstrap: 2000     # resamples for the path-ratio interval (0: none)
 seed: 0             # bootstrap generator seed

@@ -1,11 +1,7 @@
-# Closed loop in IR-SIM:
+# Closed loop in IR-SIM (eval/run_irsim.py), one episode per seed:
 #   python eval/run_irsim.py world=PATH_OR_NAME planner=neupan episodes=10 max_steps=1000 out=FILE.json
 # Without arguments (the README's quick start): the multi-frame planner in the built-in dynamic
 # world, 3 episodes.
-# world: a path to an IR-SIM YAML or the name of a shipped world in configs/worlds/
-#        (corridor, random_static, random_dynamic, small).
-# route: optional YAML with ipath.waypoints / ipath.curve_style (the reference_planner.yaml
-#        format); the robot follows start -> waypoints. Without it: start -> the world's goal.
 defaults:
   - planner: mfneupan
   - robot: diff
@@ -15,11 +11,11 @@ defaults:
   - prediction: none
   - _self_
 
-world: random_dynamic
-route: null
+world: random_dynamic  # an IR-SIM YAML path, or a shipped world in configs/worlds/ (corridor, random_static, random_dynamic, small)
+route: null            # YAML with ipath.waypoints / ipath.curve_style (reference_planner.yaml format); null: start -> the world's goal
 episodes: 3
 seed_start: 0          # seeds seed_start .. seed_start + episodes - 1
-max_steps: 1000
+max_steps: 1000        # steps before an episode is a timeout
 arrive_threshold: 0.1  # success radius around the route end (m), the reference's
 out: null              # JSON path; default <hydra run dir>/irsim_<world>_<planner>.json (+ .csv)
 save_gif: false        # off-screen rendering, one GIF per episode next to the JSON

@@ -1,4 +1,4 @@
-# Tune planner weights end to end on batched MJX rollouts (mfneupan_jax.tuning):
+# Tune planner weights end to end on batched MJX rollouts (mfneupan_jax.tuning; docs/tuning.md):
 #   python train/tune_weights.py                                   # rho_1 and eta of planner=neupan
 #   python train/tune_weights.py tune.names=[rho_1,eta,d_max] tune.iterations=40
 #   python train/tune_weights.py planner=mfneupan                  # perception in the loop
@@ -10,37 +10,37 @@ defaults:
   - _self_
 
 scene:                     # mfneupan_jax.sim.mjx_env.MjxSceneConfig
-  num_obstacles: 6
-  obstacle_radius: 0.5
+  num_obstacles: 6         # obstacle slots
+  obstacle_radius: 0.5     # m
   lidar_beams: 100
-  lidar_angle_range: 3.1415926
-  lidar_range_max: 10.0
-  lidar_height: 0.5
+  lidar_angle_range: 3.1415926  # rad, centred on the heading
+  lidar_range_max: 10.0    # m
+  lidar_height: 0.5        # m
   dt: ${planner.step_time}
   steps: 120               # 12 s for a 20 m route
-  route_length: 20.0
-  speed_min: 0.3
+  route_length: 20.0       # m, straight along +x
+  speed_min: 0.3           # m/s, movers' speed range
   speed_max: 1.0
-  static_fraction: 0.25
-  robot_speed: ${planner.ref_speed}
+  static_fraction: 0.25    # expected share of obstacles that stand still on the route
+  robot_speed: ${planner.ref_speed}  # the speed the movers' crossings are timed for
   turn_rate: 0.0           # course changes per second of each mover (0: constant velocity)
   turn_angle: 1.5707963    # largest turn of one change (rad)
 loss:                      # mfneupan_jax.sim.mjx_env.LossConfig
-  progress_weight: 1.0
-  collision_weight: 10.0
-  control_weight: 0.0
-  safe_distance: 0.2
-  temperature: 0.05
+  progress_weight: 1.0     # mean distance to the goal over the route length
+  collision_weight: 10.0   # softplus penalty on clearance below safe_distance
+  control_weight: 0.0      # mean squared action
+  safe_distance: 0.2       # m
+  temperature: 0.05        # m, softness of the collision penalty
 tune:                      # mfneupan_jax.tuning.TuneConfig
-  names: [rho_1, eta]
-  iterations: 20
-  learning_rate: 0.1
-  sigma: 0.1
-  pairs: 4
-  batch: 8
-  eval_batch: 32
-  seed: 0
-  max_grad_norm: 1.0
+  names: [rho_1, eta]      # planner.weights fields tuned
+  iterations: 20           # Adam steps
+  learning_rate: 0.1       # Adam step size on log w
+  sigma: 0.1               # smoothing scale on log w (about 10 % perturbations)
+  pairs: 4                 # antithetic pairs per gradient estimate
+  batch: 8                 # fresh scenes per iteration
+  eval_batch: 32           # held-out scenes scored before and after
+  seed: 0                  # scenes, perturbations and the held-out set
+  max_grad_norm: 1.0       # the estimate is clipped to this global norm
   gradient: smoothed       # smoothed (antithetic Gaussian smoothing) | pathwise (jax.grad, truncated)
   truncation: 10           # pathwise: steps between gradient cuts (0: none)
 planner_velocities: null   # true: the planner (mfneupan: perception) gets each lidar point's true
