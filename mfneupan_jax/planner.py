@@ -40,94 +40,21 @@ One control step (:func:`step`)
    used by NRMP when it supports it, so the obstacle rows are the first-order model of the
    estimate in the whole pose); solve NRMP; the new nominal is the rollout of
    the NRMP controls. If the nominal moved less than ``iter_threshold`` (max over ``k`` of
-   ``||s_new_k - s_bar_k||``), the remaining iterations are skipped (under vmap: masked out).
+   ``||s_new_k - s_bar_k||``), the remaining iterations are skipped (under vmap: masked out)
+   (:mod:`mfneupan_jax.pan`).
 5. *Output policy*: ``v_out = a v_prev + (1 - a) v*`` (``a = v_filter``, 0 disables) clipped to
    ``[-max_reverse_speed, speed_limit]`` (``speed_limit = min(max_speed[0], ref_speed +
    ref_speed_margin)``, also NRMP's upper bound: the ``-eta d`` reward must not make the robot
    race past obstacles), ``w`` clipped to ``+-w_clip``, then the stop policy below. The executed action is ``u_prev`` of the next
    NRMP solve.
 
-Stop / escape policy (replaces the reference's "output zero below 0.1 m", which freezes the
-robot in front of movers and deadlocks in static worlds):
-
-* Arrived (within ``arrive_threshold`` of the route end): command ``[0, 0]``, ``stopped = True``.
-* Danger (the DUNE clearance at the current pose, or the one predicted after executing the
-  action for one step with the points moved by ``dt v``, is below ``collision_threshold``): the
-  robot keeps planning. The action with ``|v|`` capped to ``escape_speed`` is executed if its
-  predicted clearance is at least ``min(current clearance, collision_threshold)``; otherwise the
-  candidate among ``{(+-escape_speed, 0), (0, +-w_clip), (0, 0)}`` with the largest predicted
-  clearance is executed. ``stopped`` is True only when that choice is ``(0, 0)``, and the next step
-  plans again from scratch: there is no latched freeze. (The one-step check matters because the
-  NRMP obstacle rows depend on the position only: turning in place can swing a corner of the
-  rectangle into an obstacle.)
-* Guard (``guard_horizon = K > 0``; off by default, on in ``planner=mfneupan``): the one-step
-  check above cannot see a mover that will arrive within the next second, nor can NRMP, linearized
-  about a robot at rest, express "turn, then drive away"; among movers faster than
-  ``max_reverse_speed`` a stalled robot was run over. With the guard, the executed plan (the
-  action, then the NRMP controls) is rolled out over ``K`` steps and scored by
-  ``min_t (clearance_t + guard_slack t dt)``, the exact polygon clearance to the points valid at
-  step ``t`` moved by ``t dt v``. If that score is below ``guard_threshold`` (or the current
-  clearance below ``collision_threshold``), it is replaced by the best constant control of the
-  grid ``{-max_reverse_speed} + guard_speeds`` x ``guard_turns`` turn rates in ``[-w_clip,
-  w_clip]``: among those scoring at least ``guard_threshold`` the one ending nearest the reference
-  at step ``K``, otherwise the highest score. With ``guard_unseen_speed = v_u > 0`` the safe
-  candidates are first ranked by their *unseen margin* (capped at 0; :func:`_unseen_margin`),
-  how far the robot would go into space that no view of the last ``guard_unseen_frames`` steps
-  covered, eroded by ``v_u`` per second of age: a mover the sensor never saw may be there.
-  Optionally (``guard_unseen_trigger``) a plan that reverses into such space triggers the guard.
-  Guard speeds may reverse faster than
-  ``max_reverse_speed`` (only here, checked against the remembered points behind). The chosen
-  constant control becomes the next warm start. The guard replaces the escape candidates above.
-* Otherwise the post-processed NRMP action. Reversing is limited to ``max_reverse_speed`` (the NRMP
-  lower speed bound, default 0.3 m/s), far below the forward limit, because the lidar does not see
-  behind.
-
-Stall policy (the reference's local minimum: it parks about ``d_max`` in front of an obstacle).
-The cost has true local minima -- wherever every move that gains tracking loses clearance below
-``d_max`` (``-eta d`` outweighs the tracking pull, e.g. a 3 m gap for the 2 m robot) -- and the
-warm-started PAN has spurious fixed points (a plan that keeps deferring its motion to the end of
-the horizon, re-linearized about itself). A step is *stalled* when the progress rate along the
-route is below ``stall_speed`` outside the final approach; the counter ``stall`` (steps) goes up
-on stalled steps and down otherwise, capped at ``(stall_time + stall_relax_time) / dt``.
-
-* Restart: every ``stall_time`` while ``stall >= stall_time / dt`` the warm start is discarded
-  (nominal at rest, fresh ADMM state), a cheap multi-start of the local method.
-* Margin relaxation: with ``r = clip((stall dt - stall_time) / stall_relax_time, 0, 1)`` NRMP
-  uses ``d_max' = d_max + r (min(stall_d_max, d_max) - d_max)`` and ``q_s' = q_s (1 + r
-  (stall_q_gain - 1))``; the hinge on ``d >= d_min`` still keeps the robot off obstacles. Progress
-  lowers ``stall`` again, so the full margin comes back gradually.
-* Break (``stall_break_time > 0``, acts through the guard; on in ``planner=mfneupan_static``):
-  in a static scene neither of the above always helps. NRMP can keep the robot where every move
-  loses clearance below the relaxed ``d_max``; or the guard, asked to keep ``guard_threshold``,
-  picks the safe candidate ending nearest the reference, which is standing still when every safe
-  candidate that moves backs away. Nothing in the scene will change either. So when ``stall`` has
-  stayed at its cap for ``stall_break_time`` seconds with no valid point faster than
-  ``stall_break_static_speed`` within ``stall_break_radius`` of the robot, the guard executes,
-  for ``stall_break_steps`` steps, its candidate with the largest look-ahead score among those
-  that keep ``guard_threshold`` and move (``v != 0``; reversing no faster than
-  ``max_reverse_speed``: the robot cannot see behind, and its memory of what it saw there lasts
-  only the history). Ranking them by the end nearest the reference instead, as the guard does,
-  collided in 2 of 30 non_obs episodes (with the 10-frame history). Then NRMP plans again from
-  the new pose, and another break follows if the robot stays stuck. A fast point near (a mover:
-  waiting may help there, and backing away blind is how movers hit the robot) ends a break or
-  prevents one. Without a safe candidate that moves, the guard's usual choice stands. The break needs a memory of what is
-  behind longer than the stall: ``planner=mfneupan_static`` keeps a 3 s history and the
-  static-point memory (:mod:`mfneupan_jax.perception`, step 11; README, "Static worlds").
-
-Detour (the route itself passes through an obstacle, e.g. the corridor's baffles). Lateral offsets
-``j detour_step``, ``|j detour_step| <= detour_max_offset``, of the whole reference (along the
-left normal of each reference heading) are checked, while stalled (``stall >= stall_time / dt``),
-against the current points (not moved; a detour is an escape, not a way to dodge movers): an
-offset is *free* if the robot polygon at every shifted reference pose keeps ``detour_clearance``
-(lower bound ``max_i (G_i q - h_i)`` of the distance). The route itself when free, else the free
-offset nearest the previous one (ties: more clearance), else the previous one. Once the route is
-blocked the offset is held until the progress passes the arc length of the farthest reference
-state at that time (``offset_hold``): the lidar sees only the front, so the blocking obstacle
-can leave the view before it is passed. When not stalled the offset is kept until the progress
-passes ``offset_hold``, then dropped. No offset in the final approach. While stalled (not merely
-detouring: that made the robot worse among movers), the reference headings get the line-of-sight correction ``atan2(-e, los_lookahead)`` (``e`` the
-robot's signed lateral error to the shifted reference line at ``k = 0``): linearized at rest the
-unicycle cannot move sideways, so a lateral error alone gives NRMP no reason to turn.
+Policies (:mod:`mfneupan_jax.policies`, where each is described): the *stop / escape policy*
+(in danger, the escape candidates, or the reference's stop rule with ``stop_policy="stop"``), the
+*guard* (``guard_horizon > 0``: the plan checked one second ahead against the moving points, with
+the *unseen margin* for space the sensor has not viewed), the *stall policy* (restarts, margin
+relaxation and the stall break, for the reference's local minimum) and the *detour* (lateral
+reference offsets where the route itself is blocked). :func:`step` is the pipeline
+``_inputs -> _reference_stage -> _warm_start -> pan.solve -> _output_policy``.
 """
 
 from __future__ import annotations
@@ -143,10 +70,12 @@ import numpy as np
 from jax import lax
 
 from mfneupan_jax import nrmp as nrmp_lib
+from mfneupan_jax import pan as pan_lib
 from mfneupan_jax import path as path_lib
+from mfneupan_jax import policies
 from mfneupan_jax.config import ConfigError, from_dict
-from mfneupan_jax.dune import DuneParams, dune_mu, load_dune, polygon_clearance
-from mfneupan_jax.robot import Robot, make_robot, rollout, rotation, unicycle_step
+from mfneupan_jax.dune import DuneParams, load_dune
+from mfneupan_jax.robot import Robot, make_robot, rollout
 
 __all__ = [
     "PlannerConfig",
@@ -229,7 +158,7 @@ class PlannerConfig:
       guard_unseen_trigger: also trigger the guard when the executed plan reverses (``v < 0`` at
         some step) into space with a negative unseen margin.
       stall_break_time: seconds at the stall counter's cap before a stall break (0 disables it;
-        needs the guard); see "Stall policy".
+        needs the guard); see "Stall policy" in :mod:`mfneupan_jax.policies`.
       stall_break_steps: steps a stall break lasts.
       stall_break_radius, stall_break_static_speed: a valid point faster than the speed (m/s)
         within the radius (m) of the robot prevents or ends a break.
@@ -239,7 +168,7 @@ class PlannerConfig:
       stall_policy: ``False`` turns the stall policy (restarts, margin relaxation, detour,
         line-of-sight headings) off: the reference has none.
       stop_policy: without the guard, what happens in danger: ``"escape"`` (default, the escape
-        candidates of "Stop / escape policy") or ``"stop"``, the reference's rule: command
+        candidates of "Stop / escape policy" in :mod:`mfneupan_jax.policies`) or ``"stop"``, the reference's rule: command
         exactly ``[0, 0]`` while the current clearance is below ``collision_threshold``.
     """
 
@@ -409,7 +338,7 @@ class PlannerState(NamedTuple):
       last_action: ``(2,)`` the last executed ``[v, w]``.
       step_count: ``()`` int32 number of steps taken.
       stall: ``()`` int32 stall counter (steps): +1 while the progress rate is below
-        ``stall_speed``, -1 otherwise (see the stall policy in the module docstring).
+        ``stall_speed``, -1 otherwise (the stall policy, :mod:`mfneupan_jax.policies`).
       offset: ``()`` lateral offset (m, left positive) of the reference (detour).
       offset_hold: ``()`` progress (arc length) before which the offset is not dropped.
       seen_poses: ``(S, 3)`` sensor poses of the last ``S = guard_unseen_frames`` steps, newest
@@ -596,166 +525,112 @@ def _downsample(valid, n_keep: int, dist2):
     return idx, sel[idx]
 
 
-def _to_robot_frame(world, s_bar):
-    """``world: (T+1, N, 2)`` -> robot frame at each ``s_bar_t``: ``R_t^T (o - p_t)``."""
-    R = rotation(s_bar[:, 2])  # (T+1, 2, 2)
-    return jnp.einsum("tji,tnj->tni", R, world - s_bar[:, None, :2])
+class _Inputs(NamedTuple):
+    """The step's points after validation and downsampling to ``N_d``."""
+
+    valid: jax.Array  # (N,) valid input points
+    pts: jax.Array  # (N_d, 2) world points (zero where invalid)
+    vel: jax.Array  # (N_d, 2) their velocities
+    pw: jax.Array  # (N_d,) NRMP penalty weights
+    sidx: jax.Array  # (N_d,) int32 step indices (-1: every step)
+    d_valid: jax.Array  # (N_d,) valid among the kept
 
 
-def _min_clearance(dune: DuneParams, poses, pts, valid):
-    """Minimum DUNE distance over valid ``pts: (N, 2)`` for each of ``poses: (C, 3)`` -> ``(C,)``."""
-    world = jnp.broadcast_to(pts[None], (poses.shape[0],) + pts.shape)
-    q = _to_robot_frame(world, poses)
-    mu = dune_mu(dune, q)
-    dist = jnp.sum(mu * (q @ dune.G.T - dune.h[None, None, :]), axis=-1)
-    dist = jnp.where(valid[None, :] & jnp.isfinite(dist), dist, jnp.inf)
-    return jnp.min(dist, axis=-1)
+def _inputs(cfg: PlannerConfig, pose, points, mask, velocities, point_weights, step_index,
+            dtype) -> _Inputs:
+    """Step 1: mask non-finite points, fill the optional inputs, keep the ``N_d`` nearest."""
+    points = jnp.asarray(points, dtype)
+    N = points.shape[0]
+    valid = jnp.asarray(mask, bool) & jnp.all(jnp.isfinite(points), axis=-1)
+    vel = jnp.zeros((N, 2), dtype) if velocities is None else jnp.asarray(velocities, dtype)
+    pw = jnp.ones((N,), dtype) if point_weights is None else jnp.asarray(point_weights, dtype)
+    sidx = (
+        jnp.full((N,), -1, jnp.int32) if step_index is None else jnp.asarray(step_index, jnp.int32)
+    )
+    valid = valid & jnp.all(jnp.isfinite(vel), axis=-1) & jnp.isfinite(pw)
+    points = jnp.where(valid[:, None], points, 0.0)
+    vel = jnp.where(valid[:, None], vel, 0.0)
+    pw = jnp.where(valid, pw, 0.0)
+    n_d = min(cfg.dune_max_num, N)
+    idx, d_valid = _downsample(valid, n_d, jnp.sum((points - pose[None, :2]) ** 2, axis=-1))
+    return _Inputs(valid, points[idx], vel[idx], pw[idx], sidx[idx], d_valid)
 
 
-def _guard_controls(cfg: PlannerConfig, dtype):
-    """The guard's constant controls: ``{-max_reverse_speed} + guard_speeds`` x ``guard_turns``
-    turn rates evenly in ``[-w_clip, w_clip]`` -> ``(C, 2)``."""
-    speeds = sorted({-float(cfg.max_reverse_speed), *map(float, cfg.guard_speeds)})
-    n = cfg.guard_turns
-    turns = [0.0] if n == 1 else [cfg.w_clip * (2.0 * i / (n - 1) - 1.0) for i in range(n)]
-    return jnp.asarray([[v, w] for v in speeds for w in turns], dtype)
+def _reference_stage(cfg: PlannerConfig, dune: DuneParams, state: PlannerState, pose,
+                     inp: _Inputs):
+    """Step 2: the reference, the stall counter, the detour offset and the line-of-sight
+    headings (:mod:`mfneupan_jax.policies`). Returns ``(ref, stall, offset, offset_hold)``."""
+    ref = _reference(cfg, state.path, pose, state.progress)
+    stall = policies.stall_update(cfg, state.stall, state.step_count, state.progress, ref)
+    offset, offset_hold = policies.detour_offset(
+        cfg, dune, ref, state.offset, state.offset_hold, inp.pts, inp.d_valid & (inp.sidx == -1),
+        stall.long,
+    )
+    s_ref = policies.shift_reference(ref.s_ref, offset)
+    turn = policies.los_turn(cfg, pose, s_ref, stall.long, ref.remaining)
+    return ref._replace(s_ref=s_ref.at[:, 2].add(turn)), stall, offset, offset_hold
 
 
-def _lookahead_clearance(cfg: PlannerConfig, dune: DuneParams, traj, world, step_valid):
-    """Guard score of trajectories ``traj: (C, T+1, 3)``: ``min_t`` over steps ``1..K`` of the
-    exact clearance of the robot polygon at ``traj[:, t]`` to the points valid at step ``t``
-    (``world[t]``, moved by ``t dt v``) plus ``guard_slack t dt`` -> ``(C,)``."""
-    K = cfg.guard_horizon
-    R = rotation(traj[:, 1:K + 1, 2])  # (C, K, 2, 2)
-    rel = world[None, 1:K + 1] - traj[:, 1:K + 1, None, :2]  # (C, K, N, 2)
-    q = jnp.einsum("ctji,ctnj->ctni", R, rel)
-    d = polygon_clearance(q, dune.G, dune.h)
-    d = jnp.min(jnp.where(step_valid[None, 1:K + 1], d, jnp.inf), axis=-1)  # (C, K)
-    slack = cfg.guard_slack * cfg.step_time * jnp.arange(1, K + 1, dtype=d.dtype)
-    return jnp.min(d + slack[None], axis=-1)
+def _warm_start(cfg: PlannerConfig, state: PlannerState, pose, restart, dtype):
+    """Step 3: the previous controls shifted by one step and their rollout, the shifted ADMM
+    state; a stall restart discards both (the robot at rest, a fresh ADMM state)."""
+    u_bar = jnp.concatenate([state.u_bar[1:], state.u_bar[-1:]], axis=0)
+    u_bar = jnp.where(restart, jnp.zeros_like(u_bar), u_bar)
+    s_bar = rollout(pose, u_bar, cfg.step_time)
+    warm = jax.tree.map(
+        lambda a, b: jnp.where(restart, b, a),
+        _shift_warm(cfg, state.warm),
+        nrmp_lib.init_warm(cfg.nrmp_config, _zero_problem(cfg, dtype)),
+    )
+    return s_bar, u_bar, warm
 
 
-def _guard_choice(cfg: PlannerConfig, clear, gap, margin=None):
-    """Index of the guard's pick among candidates with look-ahead scores ``clear: (C,)``, end
-    distances ``gap: (C,)`` to the reference and optional unseen margins ``(C,)``: among those
-    with ``clear >= guard_threshold`` the smallest ``gap`` (with margins: the largest
-    ``min(margin, 0) - 1e-3 gap``); when none is safe, the largest ``clear``."""
-    safe = clear >= cfg.guard_threshold
-    if margin is None:
-        return jnp.argmax(jnp.where(safe, cfg.guard_threshold - 1e-3 * gap, clear))
-    pref = jnp.minimum(margin, 0.0) - 1e-3 * gap
-    return jnp.where(jnp.any(safe), jnp.argmax(jnp.where(safe, pref, -jnp.inf)), jnp.argmax(clear))
+def _moved_points(cfg: PlannerConfig, inp: _Inputs, dtype):
+    """The points at each horizon step, ``o + t dt v`` ``(T+1, N_d, 2)``, and which point
+    constrains which step ``(T+1, N_d)`` (-1 every step, j only step j, 0 the current pose)."""
+    t_idx = jnp.arange(cfg.receding + 1, dtype=jnp.int32)
+    world = inp.pts[None] + (t_idx.astype(dtype) * cfg.step_time)[:, None, None] * inp.vel[None]
+    sidx = inp.sidx[None, :]
+    step_valid = inp.d_valid[None, :] & ((sidx == -1) | (sidx == t_idx[:, None]))
+    return world, step_valid
 
 
-def _polygon_samples(G, h):
-    """Vertices and edge midpoints ``(2E, 2)`` of the convex polygon ``G q <= h`` whose rows
-    are its edges in order (:func:`mfneupan_jax.robot.polygon_halfspaces`)."""
-    G1, h1 = jnp.roll(G, -1, axis=0), jnp.roll(h, -1)
-    det = G[:, 0] * G1[:, 1] - G[:, 1] * G1[:, 0]
-    verts = jnp.stack([h * G1[:, 1] - G[:, 1] * h1, G[:, 0] * h1 - h * G1[:, 0]], -1) / det[:, None]
-    return jnp.concatenate([verts, 0.5 * (verts + jnp.roll(verts, -1, axis=0))], axis=0)
+def _relaxed_weights(cfg: PlannerConfig, weights: PlannerWeights, relax) -> PlannerWeights:
+    """The stall policy's margin relaxation of ``d_max`` and ``q_s``."""
+    d_max_full = weights.d_max
+    d_max = d_max_full + relax * (jnp.minimum(cfg.stall_d_max, d_max_full) - d_max_full)
+    q_s = weights.q_s * (1.0 + relax * (cfg.stall_q_gain - 1.0))
+    return weights._replace(d_max=d_max, q_s=q_s)
 
 
-def _unseen_margin(cfg: PlannerConfig, dune: DuneParams, traj, seen_poses, seen_valid):
-    """Unseen margin of trajectories ``traj: (C, T+1, 3)`` over steps ``1..K`` -> ``(C,)``.
-
-    A mover the sensor has not seen moves at most ``v_u = guard_unseen_speed``. If a point ``x``
-    lay inside the field of view of the frame ``k`` steps old, at depth ``s_k(x)`` (signed
-    distance to the view's boundary: ``min(rho sin(alpha - |phi|), range - rho)`` for bearing
-    ``phi`` and range ``rho`` from that sensor pose, ``alpha`` the half angle; the edge term
-    clipped to ``rho`` and dropped for ``alpha >= pi``), no unseen mover can be at ``x`` ``t``
-    steps ahead while ``s_k(x) - v_u (k + t) dt >= 0``. The margin of a pose is
-    ``min_x max_k (s_k(x) - v_u (k + t) dt)`` over the robot polygon's vertices and edge
-    midpoints ``x``; a trajectory's is its minimum over the steps. Movers hidden behind other
-    obstacles inside the view are not modelled (only the field of view).
-    """
-    K = cfg.guard_horizon
-    dt = cfg.step_time
-    dtype = traj.dtype
-    samp = _polygon_samples(dune.G.astype(dtype), dune.h.astype(dtype))  # (P, 2)
-    R = rotation(traj[:, 1:K + 1, 2])  # (C, K, 2, 2)
-    X = traj[:, 1:K + 1, None, :2] + jnp.einsum("ckij,pj->ckpi", R, samp)  # (C, K, P, 2)
-    rel = X[..., None, :] - seen_poses[None, None, None, :, :2]  # (C, K, P, S, 2)
-    c = jnp.cos(seen_poses[:, 2])[None, None, None]
-    s = jnp.sin(seen_poses[:, 2])[None, None, None]
-    fwd = rel[..., 0] * c + rel[..., 1] * s
-    lat = -rel[..., 0] * s + rel[..., 1] * c
-    rho = jnp.sqrt(fwd * fwd + lat * lat)
-    depth = cfg.guard_unseen_fov_range - rho
-    alpha = float(cfg.guard_unseen_fov_half_angle)
-    if alpha < math.pi:
-        phi = jnp.arctan2(lat, fwd)
-        edge = rho * jnp.sin(jnp.clip(alpha - jnp.abs(phi), -math.pi / 2, math.pi / 2))
-        depth = jnp.minimum(depth, edge)
-    S = seen_poses.shape[0]
-    age = dt * (jnp.arange(S, dtype=dtype)[None, :] + jnp.arange(1, K + 1, dtype=dtype)[:, None])
-    m = depth - cfg.guard_unseen_speed * age[None, :, None, :]  # (C, K, P, S)
-    m = jnp.where(seen_valid[None, None, None], m, jnp.asarray(-1e3, dtype))
-    return jnp.min(jnp.max(m, axis=-1), axis=(1, 2))
-
-
-def _shift_reference(s_ref, offset):
-    """Moves the reference states ``offset`` metres to the left of their headings."""
-    th = s_ref[:, 2]
-    normal = jnp.stack([-jnp.sin(th), jnp.cos(th)], axis=-1)
-    return jnp.concatenate([s_ref[:, :2] + offset * normal, s_ref[:, 2:]], axis=1)
-
-
-def _detour_offset(
-    cfg: PlannerConfig, dune: DuneParams, ref, offset_prev, hold, pts, valid, choose
-):
-    """Lateral offset of the reference (see "Detour" in the module docstring).
-
-    Returns ``(offset, hold)``: the offset and the progress before which it is kept. A new offset
-    is chosen only when ``choose`` (stalled); otherwise the previous one is kept until the
-    progress passes ``hold``, then the route itself is used.
-
-    Candidates ``j * detour_step`` for ``|j * detour_step| <= detour_max_offset``; a candidate is
-    free if the robot polygon at every shifted reference pose keeps at least ``detour_clearance``
-    to the valid ``pts`` (lower bound ``max_i (G_i q - h_i)`` of the distance, ``G`` unit rows).
-    The route itself (0) when free and the progress has passed ``hold``, else the free candidate
-    nearest the previous offset (ties: more clearance), else the previous offset. While the route
-    is blocked, ``hold`` is the arc length of the last reference state: the lidar sees only the
-    front, so a blocked stretch may drop out of view before the robot has passed it. The final
-    approach uses the route itself.
-    """
-    n = int(math.floor(cfg.detour_max_offset / cfg.detour_step + 1e-9))
-    dtype = ref.s_ref.dtype
-    offset_prev = jnp.asarray(offset_prev, dtype)
-    hold_prev = jnp.asarray(hold, dtype)
-
-    def choose_offset(_):
-        offs = cfg.detour_step * jnp.arange(-n, n + 1, dtype=dtype)  # (C,)
-        poses = jax.vmap(lambda o: _shift_reference(ref.s_ref, o))(offs)  # (C, T+1, 3)
-        C, T1 = poses.shape[0], poses.shape[1]
-        flat = poses.reshape(C * T1, 3)
-        # Edge margins G_k R^T (o - p) - h_k = n_k . o - (n_k . p + h_k) with the world-frame
-        # normals n_k = R G_k^T: one (C T1 E, 2) x (2, N) product instead of a transform per pair.
-        normals = jnp.einsum("cij,kj->cki", rotation(flat[:, 2]), dune.G)  # (C T1, E, 2)
-        offset_k = jnp.einsum("cki,ci->ck", normals, flat[:, :2]) + dune.h[None, :]
-        E = dune.G.shape[0]
-        margins = (normals.reshape(-1, 2) @ pts.T).reshape(C * T1, E, -1) - offset_k[..., None]
-        sd = jnp.max(margins, axis=1)  # (C T1, N) lower bound of the distance
-        sd = jnp.where(valid[None, :], sd, jnp.inf)
-        clear = jnp.min(sd.reshape(C, T1 * pts.shape[0]), axis=-1)  # (C,)
-        free = clear >= cfg.detour_clearance
-        score = jnp.abs(offs - offset_prev) - 1e-3 * jnp.minimum(clear, 10.0)
-        best = offs[jnp.argmin(jnp.where(free, score, jnp.inf))]
-        blocked = ~free[n]
-        horizon_end = ref.progress + cfg.receding * cfg.step_time * cfg.ref_speed
-        new_hold = jnp.where(blocked, jnp.maximum(hold_prev, horizon_end), hold_prev)
-        keep = blocked | (ref.progress < new_hold)
-        chosen = jnp.where(keep, jnp.where(jnp.any(free), best, offset_prev), 0.0)
-        return chosen.astype(dtype), new_hold.astype(dtype)
-
-    def keep_offset(_):
-        kept = jnp.where(ref.progress < hold_prev, offset_prev, 0.0)
-        return kept.astype(dtype), hold_prev
-
-    # The candidate check runs only while stalled (unbatched: a real branch).
-    new, hold = lax.cond(choose, choose_offset, keep_offset, None)
-    final = ref.remaining <= cfg.approach_radius
-    return jnp.where(final, 0.0, new).astype(dtype), hold.astype(dtype)
+def _output_policy(cfg: PlannerConfig, dune: DuneParams, state: PlannerState, pose, inp: _Inputs,
+                   ref, stall, pan: pan_lib.PanResult, world, step_valid, seen_poses, seen_valid):
+    """Step 5: filter and clip NRMP's first control, then the guard or the escape / stop rule
+    (:mod:`mfneupan_jax.policies`). Returns ``(policies.Action, policies.StallBreak, arrived)``."""
+    dtype = pose.dtype
+    u_star = pan.sol.u[0]
+    a = cfg.v_filter
+    # The solver meets its bounds to its tolerance; the command meets them exactly.
+    v_out = jnp.clip(
+        a * state.last_action[0] + (1.0 - a) * u_star[0], -cfg.max_reverse_speed, cfg.speed_limit
+    )
+    w_out = jnp.clip(u_star[1], -cfg.w_clip, cfg.w_clip)
+    action = jnp.stack([v_out, w_out]).astype(dtype)
+    is_arrived = path_lib.arrived(
+        state.path, pose, ref.progress, cfg.arrive_threshold, cfg.arrive_progress_margin
+    )
+    if cfg.guard_horizon > 0:
+        brk = policies.stall_break(cfg, state, stall.stall, stall.cap, pose, inp.pts, inp.vel,
+                                   inp.d_valid, is_arrived)
+        act = policies.guard(cfg, dune, pose, action, pan.sol.u, pan.s_opt, pan.min_distance,
+                             world, step_valid, ref.s_ref, seen_poses, seen_valid, brk.breaking,
+                             is_arrived)
+    else:
+        brk = policies.StallBreak(state.stuck, state.break_left, jnp.zeros((), bool))
+        act = policies.escape(cfg, dune, pose, action, pan.sol.u, pan.s_opt, pan.min_distance,
+                              world, step_valid, is_arrived)
+    return act._replace(action=jnp.where(is_arrived, jnp.zeros_like(act.action), act.action)), \
+        brk, is_arrived
 
 
 def step(
@@ -782,334 +657,40 @@ def step(
       step_index: optional ``(N,)`` int: ``-1`` every horizon step, ``j`` only step ``j``
         (``0``: the current pose only).
     """
-    T, dt = cfg.receding, cfg.step_time
-    ncfg = cfg.nrmp_config
     dune = params.dune
     dtype = state.path.points.dtype
     pose = jnp.asarray(pose, dtype)
-    points = jnp.asarray(points, dtype)
-    N = points.shape[0]
-    seen_poses, seen_valid = state.seen_poses, state.seen_valid
-    if cfg.guard_unseen_speed > 0:  # the sensor's pose joins the memory of viewpoints
-        ox, oy, oth = cfg.guard_unseen_sensor
-        sensor = jnp.concatenate([pose[:2] + rotation(pose[2]) @ jnp.asarray([ox, oy], dtype),
-                                  pose[2:] + oth])
-        seen_poses = jnp.concatenate([sensor[None], seen_poses[:-1]], axis=0)
-        seen_valid = jnp.concatenate([jnp.ones((1,), bool), seen_valid[:-1]], axis=0)
-    valid = jnp.asarray(mask, bool) & jnp.all(jnp.isfinite(points), axis=-1)
-    vel = jnp.zeros((N, 2), dtype) if velocities is None else jnp.asarray(velocities, dtype)
-    pw = jnp.ones((N,), dtype) if point_weights is None else jnp.asarray(point_weights, dtype)
-    sidx = (
-        jnp.full((N,), -1, jnp.int32) if step_index is None else jnp.asarray(step_index, jnp.int32)
-    )
-    valid = valid & jnp.all(jnp.isfinite(vel), axis=-1) & jnp.isfinite(pw)
-    points = jnp.where(valid[:, None], points, 0.0)
-    vel = jnp.where(valid[:, None], vel, 0.0)
-    pw = jnp.where(valid, pw, 0.0)
-
-    # 1. Downsample to N_d: the nearest to the robot.
-    n_d = min(cfg.dune_max_num, N)
-    idx, d_valid = _downsample(valid, n_d, jnp.sum((points - pose[None, :2]) ** 2, axis=-1))
-    pts, vel, pw, sidx = points[idx], vel[idx], pw[idx], sidx[idx]
-    K = cfg.nrmp_max_num
-    k_sel = min(K, n_d)
-
-    # 2. Reference; stall counter, restarts and the relaxed safety margin ("Stall policy" in the
-    # module docstring); the reference shifted sideways where the route is blocked ("Detour").
-    ref = _reference(cfg, state.path, pose, state.progress)
-    rate = (ref.progress - state.progress) / dt
-    stalled = (rate < cfg.stall_speed) & (ref.remaining > cfg.approach_radius) & cfg.stall_policy
-    period = max(1, round(cfg.stall_time / dt))
-    cap = period + max(1, round(cfg.stall_relax_time / dt))
-    stall = jnp.clip(state.stall + jnp.where(stalled, 1, -1), 0, cap).astype(jnp.int32)
-    restart = stalled & (stall >= period) & ((state.step_count + 1) % period == 0)
-    relax = jnp.clip(
-        (stall.astype(dtype) * dt - cfg.stall_time) / cfg.stall_relax_time, 0.0, 1.0
-    )
-    offset, offset_hold = _detour_offset(
-        cfg, dune, ref, state.offset, state.offset_hold, pts, d_valid & (sidx == -1),
-        stall >= period,
-    )
-    s_ref = _shift_reference(ref.s_ref, offset)
-    # Line-of-sight headings: at rest the linearized unicycle cannot move sideways, so a lateral
-    # error alone gives NRMP no reason to turn; aim the reference headings back at the line.
-    los = (stall >= period) & (ref.remaining > cfg.approach_radius)
-    th0 = s_ref[0, 2]
-    lat = jnp.dot(pose[:2] - s_ref[0, :2], jnp.stack([-jnp.sin(th0), jnp.cos(th0)]))
-    turn = jnp.where(los, jnp.arctan2(-lat, cfg.los_lookahead), 0.0)
-    ref = ref._replace(s_ref=s_ref.at[:, 2].add(turn))
-
-    # 3. Warm start (a restart discards it: the robot at rest is the nominal, fresh ADMM state).
-    u_bar = jnp.concatenate([state.u_bar[1:], state.u_bar[-1:]], axis=0)
-    u_bar = jnp.where(restart, jnp.zeros_like(u_bar), u_bar)
-    s_bar = rollout(pose, u_bar, dt)
-    warm = jax.tree.map(
-        lambda a, b: jnp.where(restart, b, a),
-        _shift_warm(cfg, state.warm),
-        nrmp_lib.init_warm(ncfg, _zero_problem(cfg, dtype)),
-    )
-
-    t_idx = jnp.arange(T + 1, dtype=jnp.int32)
-    world = pts[None] + (t_idx.astype(dtype) * dt)[:, None, None] * vel[None]  # (T+1, N_d, 2)
-    # Which point constrains which step: -1 every step, j only step j (0: the current pose only).
-    step_valid = d_valid[None, :] & ((sidx[None, :] == -1) | (sidx[None, :] == t_idx[:, None]))
-    d_max_full = params.weights.d_max
-    d_max = d_max_full + relax * (jnp.minimum(cfg.stall_d_max, d_max_full) - d_max_full)
-    q_s = params.weights.q_s * (1.0 + relax * (cfg.stall_q_gain - 1.0))
-    weights = params.weights._replace(d_max=d_max, q_s=q_s)
-
-    # DUNE candidates per step: the n_c points nearest by the exact polygon clearance (all N_d
-    # when n_c = N_d). DUNE's estimate is within millimetres of that clearance, so its K nearest
-    # are among them; the network then runs on (T+1, n_c) points instead of (T+1, N_d).
-    n_c = n_d if cfg.dune_candidate_factor == 0 else min(n_d, cfg.dune_candidate_factor * K)
-
-    def features(s_bar):
-        q = _to_robot_frame(world, s_bar)  # (T+1, N_d, 2)
-        if n_c < n_d:
-            rank = jnp.where(step_valid, polygon_clearance(q, dune.G, dune.h), jnp.inf)
-            # (The barrier keeps XLA from turning this top_k into a full sort on CPU.)
-            neg_rank, cand = lax.optimization_barrier(lax.top_k(-rank, n_c))  # (T+1, n_c)
-            q = jnp.take_along_axis(q, cand[..., None], axis=1)
-            c_valid = neg_rank > -jnp.inf
-        else:
-            cand = None  # the candidates are the N_d points themselves
-            c_valid = step_valid
-        mu = dune_mu(dune, q)  # (T+1, n_c, E)
-        dist = jnp.sum(mu * (q @ dune.G.T - dune.h[None, None, :]), axis=-1)
-        dist = jnp.where(c_valid & jnp.isfinite(dist), dist, jnp.inf)
-        # Heading sensitivity of the estimate (mu fixed): d/dth R(th)^T (o - p) = (q_y, -q_x).
-        dq = jnp.stack([q[..., 1], -q[..., 0]], axis=-1)
-        lam_th = jnp.sum(mu * (dq @ dune.G.T), axis=-1)
-        return (mu, lam_th, cand), dist
-
-    def problem_for(s_bar, u_bar, mu, dist):
-        d = dist[1:]
-        neg, sel = lax.top_k(-d, k_sel)  # (T, k_sel) indices into the candidates
-        sel_mask = jnp.isfinite(neg)
-        gather = lambda a: jnp.take_along_axis(a, sel.reshape(sel.shape + (1,) * (a.ndim - 2)), axis=1)  # noqa: E731
-        mu, lam_th, cand = mu
-        orig = sel if cand is None else jnp.take_along_axis(cand[1:], sel, axis=1)  # into N_d
-        o = jnp.take_along_axis(world[1:], orig[..., None], axis=1)  # (T, k, 2)
-        m = gather(mu[1:])  # (T, k, E)
-        g = jnp.take_along_axis(lam_th[1:], sel, axis=1)
-        R = rotation(s_bar[1:, 2])  # (T, 2, 2)
-        lam = -jnp.einsum("tij,tkj->tki", R, m @ dune.G)
-        mu_h = m @ dune.h
-        w = jnp.take_along_axis(jnp.broadcast_to(pw[None], (T, n_d)), orig, axis=1)
-        if k_sel < K:
-            padw = ((0, 0), (0, K - k_sel))
-            o = jnp.pad(o, padw + ((0, 0),))
-            lam = jnp.pad(lam, padw + ((0, 0),))
-            mu_h, w, g = jnp.pad(mu_h, padw), jnp.pad(w, padw), jnp.pad(g, padw)
-            sel_mask = jnp.pad(sel_mask, padw)
-        o = jnp.where(sel_mask[..., None], o, 0.0)
-        lam = jnp.where(sel_mask[..., None], lam, 0.0)
-        mu_h = jnp.where(sel_mask, mu_h, 0.0)
-        extra = {}
-        if cfg.heading_sensitivity and "lam_th" in nrmp_lib.NRMPProblem._fields:
-            extra["lam_th"] = jnp.where(sel_mask, g, 0.0)
-        return nrmp_lib.NRMPProblem(
-            s0=pose, s_bar=s_bar, u_bar=u_bar, s_ref=ref.s_ref, v_ref=ref.v_ref,
-            u_prev=state.last_action.astype(dtype), points=o, lam=lam, mu_h=mu_h,
-            weights=jnp.where(sel_mask, w, 0.0), mask=sel_mask, **extra,
-        )
-
-    # 4. PAN.
-    def iterate(s_cur, u_cur, warm_cur):
-        mu, dist = features(s_cur)
-        sol = nrmp_lib.solve(ncfg, weights, problem_for(s_cur, u_cur, mu, dist), warm_cur)
-        s_nxt = rollout(pose, sol.u, dt)
-        # a stopping test only: its norm at 0 (the shared first state) has no derivative
-        change = jnp.max(jnp.linalg.norm(lax.stop_gradient(s_nxt - s_cur), axis=-1))
-        return sol, s_nxt, change, jnp.min(dist[0])
-
-    def pan_iter(carry):
-        s_cur, sol, _, _, _, used = carry
-        new_sol, s_nxt, change, min_dist = iterate(s_cur, sol.u, sol.warm)
-        return s_nxt, new_sol, change, min_dist, change < cfg.iter_threshold, used + 1
-
-    # Early stop: a while loop, not a cond inside a fixed loop. Unbatched it skips the remaining
-    # iterations; under vmap it runs until every element has stopped and keeps each stopped
-    # element's result (a cond with a batched predicate would become a select that always runs
-    # all iter_num iterations). A while loop is not reverse-differentiable: with
-    # ``pan_early_exit=False`` the same iterations run in a fixed-length loop, each one kept only
-    # while the early stop has not happened.
-    def pan_cond(carry):
-        return (carry[5] < cfg.iter_num) & ~carry[4]
-
-    def pan_masked(_, carry):
-        new = pan_iter(carry)
-        go = pan_cond(carry)
-        return jax.tree.map(lambda a, b: jnp.where(go, a, b), new, carry)
-
-    # The carried solution starts as zeros holding the warm-start controls and ADMM state.
-    shapes = jax.eval_shape(iterate, s_bar, u_bar, warm)
-    sol_init = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes[0])._replace(
-        u=u_bar, warm=warm
-    )
-    carry = (s_bar, sol_init, jnp.zeros((), dtype), jnp.asarray(jnp.inf, dtype),
-             jnp.zeros((), bool), jnp.zeros((), jnp.int32))
-    if cfg.pan_early_exit:
-        carry = lax.while_loop(pan_cond, pan_iter, carry)
-    else:
-        carry = lax.fori_loop(0, cfg.iter_num, pan_masked, carry)
-    s_opt, sol, change, min_distance, _, used = carry
-
-    # 5. Output policy.
-    u_star = sol.u[0]
-    a = cfg.v_filter
-    # The solver meets its bounds to its tolerance; the command meets them exactly.
-    v_out = jnp.clip(
-        a * state.last_action[0] + (1.0 - a) * u_star[0], -cfg.max_reverse_speed, cfg.speed_limit
-    )
-    w_out = jnp.clip(u_star[1], -cfg.w_clip, cfg.w_clip)
-    action = jnp.stack([v_out, w_out]).astype(dtype)
-
-    is_arrived = path_lib.arrived(
-        state.path, pose, ref.progress, cfg.arrive_threshold, cfg.arrive_progress_margin
-    )
-    thr = cfg.collision_threshold
-    u_next, s_next = sol.u, s_opt
-    stuck, break_left, breaking = state.stuck, state.break_left, jnp.zeros((), bool)
-    if cfg.guard_horizon > 0:
-        # Guard ("Stop / escape policy"): the executed plan checked over the next guard_horizon
-        # steps against the points moved by t dt v; a plan that comes closer than
-        # guard_threshold is replaced by the best of a grid of constant controls.
-        Kg = cfg.guard_horizon
-        u_plan = jnp.concatenate([action[None], sol.u[1:]], axis=0)
-        s_plan = rollout(pose, u_plan, dt)
-        plan_clear = _lookahead_clearance(cfg, dune, s_plan[None], world, step_valid)[0]
-        danger = (min_distance < thr) | (plan_clear < cfg.guard_threshold)
-        if cfg.stall_break_time > 0:
-            # Stall break ("Stall policy"): stalled at the counter's cap for stall_break_time
-            # with no moving point near, a static scene will not change by itself: for
-            # stall_break_steps steps the guard executes its safest candidate that moves.
-            near = jnp.sum((pts - pose[None, :2]) ** 2, axis=-1) <= cfg.stall_break_radius ** 2
-            fast = jnp.sum(vel ** 2, axis=-1) > cfg.stall_break_static_speed ** 2
-            calm = ~jnp.any(d_valid & near & fast)
-            stuck = jnp.where((stall >= cap) & (state.break_left == 0), state.stuck + 1, 0)
-            start = (stuck >= max(1, round(cfg.stall_break_time / dt))) & calm & ~is_arrived
-            breaking = ((state.break_left > 0) | start) & calm & ~is_arrived
-            break_left = jnp.where(start, cfg.stall_break_steps, state.break_left)
-            break_left = jnp.where(breaking, break_left - 1, 0).astype(jnp.int32)
-            stuck = jnp.where(start, 0, stuck).astype(jnp.int32)
-            danger = danger | breaking
-        unseen = cfg.guard_unseen_speed > 0
-        if unseen and cfg.guard_unseen_trigger:
-            plan_unseen = _unseen_margin(cfg, dune, s_plan[None], seen_poses, seen_valid)[0]
-            danger = danger | ((plan_unseen < 0) & jnp.any(u_plan[:cfg.guard_horizon, 0] < 0))
-
-        def guard(args):
-            u_plan, s_plan, plan_clear = args
-            cands = _guard_controls(cfg, dtype)  # (C, 2)
-            u_c = jnp.broadcast_to(cands[:, None, :], (cands.shape[0], T, 2))
-            s_c = jax.vmap(rollout, in_axes=(None, 0, None))(pose, u_c, dt)
-            u_all = jnp.concatenate([u_plan[None], u_c], axis=0)  # (1 + C, T, 2)
-            traj = jnp.concatenate([s_plan[None], s_c], axis=0)
-            clear = jnp.concatenate(
-                [plan_clear[None], _lookahead_clearance(cfg, dune, s_c, world, step_valid)])
-            # Among plans that keep guard_threshold: the one ending nearest the reference
-            # (with guard_unseen_speed: first the one going least into unseen space);
-            # otherwise the largest clearance.
-            gap = jnp.linalg.norm(traj[:, Kg, :2] - ref.s_ref[Kg, :2][None], axis=-1)
-            margin = (_unseen_margin(cfg, dune, traj, seen_poses, seen_valid) if unseen
-                      else None)
-            choice = _guard_choice(cfg, clear, gap, margin)
-            if cfg.stall_break_time > 0:
-                # (moving, and reversing no faster than NRMP may: a break backs away blind)
-                moves = (cands[:, 0] != 0.0) & (cands[:, 0] >= -cfg.max_reverse_speed)
-                moves = jnp.concatenate([jnp.zeros((1,), bool), moves])
-                eligible = moves & (clear >= cfg.guard_threshold)
-                pick = jnp.argmax(jnp.where(eligible, clear, -jnp.inf))
-                choice = jnp.where(breaking & jnp.any(eligible), pick, choice)
-            chosen = u_all[choice]
-            stop = (choice > 0) & jnp.all(chosen[0] == 0.0)
-            return chosen[0], choice > 0, stop, chosen, traj[choice]
-
-        # (not triggered: the executed action, NRMP's plan and its rollout as the warm start)
-        action, escaped, stop_now, u_next, s_next = lax.cond(
-            danger & ~is_arrived, guard,
-            lambda args: (action, jnp.array(False), jnp.array(False), sol.u, s_opt),
-            (u_plan, s_plan, plan_clear),
-        )
-    else:
-        # Predicted clearance one step ahead (points moved by dt v): NRMP's obstacle rows model
-        # the position only, so a turn that swings a corner into an obstacle must be caught here.
-        next_valid = step_valid[1]
-        predicted = _min_clearance(
-            dune, unicycle_step(pose, action, dt)[None], world[1], next_valid)[0]
-        danger = jnp.minimum(min_distance, predicted) < thr
-        floor = jnp.minimum(min_distance, thr)
-
-        def escape(action):
-            capped = action.at[0].set(jnp.clip(action[0], -cfg.escape_speed, cfg.escape_speed))
-            e, wc = cfg.escape_speed, cfg.w_clip
-            cands = jnp.stack(
-                [capped, jnp.array([e, 0.0]), jnp.array([-e, 0.0]), jnp.array([0.0, wc]),
-                 jnp.array([0.0, -wc]), jnp.zeros((2,))]
-            ).astype(dtype)
-            nxt = unicycle_step(jnp.broadcast_to(pose, (cands.shape[0], 3)), cands, dt)
-            clear = _min_clearance(dune, nxt, world[1], next_valid)
-            ok = clear[0] >= floor
-            best = jnp.argmax(clear[1:]) + 1
-            choice = jnp.where(ok, 0, best)
-            return cands[choice], choice > 0, choice == cands.shape[0] - 1
-
-        if cfg.stop_policy == "stop":  # the reference's rule: zero below the threshold, now
-            danger = min_distance < thr
-            escape = lambda a: (jnp.zeros_like(a), jnp.array(False), jnp.array(True))  # noqa: E731
-        action, escaped, stop_now = lax.cond(
-            danger & ~is_arrived, escape, lambda a: (a, jnp.array(False), jnp.array(False)),
-            action
-        )
-    action = jnp.where(is_arrived, jnp.zeros_like(action), action)
-    stopped = is_arrived | stop_now
+    seen_poses, seen_valid = policies.remember_sensor_pose(cfg, pose, state.seen_poses,
+                                                           state.seen_valid)
+    inp = _inputs(cfg, pose, points, mask, velocities, point_weights, step_index, dtype)
+    ref, stall, offset, offset_hold = _reference_stage(cfg, dune, state, pose, inp)
+    s_bar, u_bar, warm = _warm_start(cfg, state, pose, stall.restart, dtype)
+    world, step_valid = _moved_points(cfg, inp, dtype)
+    weights = _relaxed_weights(cfg, params.weights, stall.relax)
+    pan = pan_lib.solve(cfg, weights, dune, pose, state.last_action, ref, world, step_valid,
+                        inp.pw, s_bar, u_bar, warm)
+    act, brk, is_arrived = _output_policy(cfg, dune, state, pose, inp, ref, stall, pan, world,
+                                          step_valid, seen_poses, seen_valid)
 
     new_state = PlannerState(
-        path=state.path,
-        progress=ref.progress,
-        u_bar=u_next,
-        s_bar=s_next,
-        warm=sol.warm,
-        last_action=action,
-        step_count=state.step_count + 1,
-        stall=stall,
-        offset=offset,
-        offset_hold=offset_hold,
-        seen_poses=seen_poses,
-        seen_valid=seen_valid,
-        stuck=stuck,
-        break_left=break_left,
+        path=state.path, progress=ref.progress, u_bar=act.u_next, s_bar=act.s_next,
+        warm=pan.sol.warm, last_action=act.action, step_count=state.step_count + 1,
+        stall=stall.stall, offset=offset, offset_hold=offset_hold, seen_poses=seen_poses,
+        seen_valid=seen_valid, stuck=brk.stuck, break_left=brk.break_left,
     )
     stats = PlannerStats(
-        nrmp=sol.stats,
-        pan_iterations=used,
-        pan_change=change,
-        num_points=jnp.sum(valid.astype(jnp.int32)),
-        num_dune_points=jnp.sum(d_valid.astype(jnp.int32)),
-        danger=danger,
-        stall=stall,
-        restart=restart,
-        offset=offset,
-        d_max=jnp.asarray(d_max, dtype),
-        escape=escaped,
-        stall_break=breaking,
-        progress=ref.progress,
-        remaining=ref.remaining,
-        dist_to_end=ref.dist_to_end,
+        nrmp=pan.sol.stats, pan_iterations=pan.used, pan_change=pan.change,
+        num_points=jnp.sum(inp.valid.astype(jnp.int32)),
+        num_dune_points=jnp.sum(inp.d_valid.astype(jnp.int32)), danger=act.danger,
+        stall=stall.stall, restart=stall.restart, offset=offset,
+        d_max=jnp.asarray(weights.d_max, dtype), escape=act.escaped, stall_break=brk.breaking,
+        progress=ref.progress, remaining=ref.remaining, dist_to_end=ref.dist_to_end,
         lateral=ref.lateral,
     )
     return PlannerOutput(
-        action=action,
-        state=new_state,
-        opt_states=s_opt,
-        opt_controls=sol.u,
-        ref_states=ref.s_ref,
-        ref_speeds=ref.v_ref,
-        min_distance=min_distance,
-        arrived=is_arrived,
-        stopped=stopped,
-        stats=stats,
+        action=act.action, state=new_state, opt_states=pan.s_opt, opt_controls=pan.sol.u,
+        ref_states=ref.s_ref, ref_speeds=ref.v_ref, min_distance=pan.min_distance,
+        arrived=is_arrived, stopped=is_arrived | act.stop, stats=stats,
     )
 
 

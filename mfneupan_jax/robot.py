@@ -40,6 +40,7 @@ __all__ = [
     "rollout",
     "linearize",
     "rotation",
+    "to_robot_frame",
 ]
 
 
@@ -183,6 +184,12 @@ def rotation(theta):
     """2-D rotation matrices ``R(theta)`` of shape ``theta.shape + (2, 2)`` (robot -> world)."""
     c, s = jnp.cos(theta), jnp.sin(theta)
     return jnp.stack([jnp.stack([c, -s], -1), jnp.stack([s, c], -1)], -2)
+
+
+def to_robot_frame(world, s_bar):
+    """``world: (T+1, N, 2)`` -> robot frame at each ``s_bar_t``: ``R_t^T (o - p_t)``."""
+    R = rotation(s_bar[:, 2])  # (T+1, 2, 2)
+    return jnp.einsum("tji,tnj->tni", R, world - s_bar[:, None, :2])
 
 
 def unicycle_step(s, u, dt):
