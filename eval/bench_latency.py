@@ -326,7 +326,7 @@ def main(cfg: DictConfig) -> dict:
         "xla_flags": os.environ.get("XLA_FLAGS"), "openblas_num_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
         "jax": jax.__version__, "backend": jax.default_backend(), "machine": platform.machine(),
         "processor": platform.processor(), "cpu_count": os.cpu_count(),
-        # the host decides the numbers (README *Latency*): model, packages, and the cores the
+        # the host decides the numbers (docs/latency.md): model, packages, and the cores the
         # process may run on (one where it was pinned, e.g. with taskset -c 0)
         "cpu": cpu_name(), "versions": versions(),
         "cpu_affinity": sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,

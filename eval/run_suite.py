@@ -7,7 +7,7 @@
 A suite (``configs/suite/*.yaml``) lists worlds with their route and episode count; paths are
 relative to the repository root. For the reference's worlds the table puts the reference NeuPAN's
 measured numbers (``../shared/anchors/neupan_irsim_baseline.json``, when present) next to ours.
-Writes one JSON (every episode of every cell), a CSV and a Markdown table (the README's).
+Writes one JSON (every episode of every cell), a CSV and a Markdown table (docs/closed_loop_results.md has them).
 """
 
 from __future__ import annotations

@@ -40,7 +40,6 @@ import dataclasses
 import functools
 import json
 import logging
-import math
 import pathlib
 import time
 from typing import Any, Callable

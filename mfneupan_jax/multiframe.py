@@ -89,7 +89,7 @@ class MultiFrameConfig:
       planner_velocities: also hand the estimated velocities of current and history points to
         the planner (it then moves them by ``t dt v`` at horizon step ``t``: a time-indexed
         constant-velocity prediction of the points themselves); virtual points get zero. On by
-        default: it measured best in IR-SIM (see ``configs/planner/mfneupan.yaml``).
+        default: it measured best in IR-SIM (see ``docs/ablations.md``, "Prediction").
       max_input_points: static padded raw input size of :class:`MfNeuPAN` (beyond it the
         points nearest the sensor inside its bands are kept).
     """

@@ -41,7 +41,7 @@ within ``margin`` metres of arc length of the end.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple, Sequence
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp

@@ -433,7 +433,6 @@ def test_moving_history_points_are_advanced():
 def test_bad_input_nan_inf_empty_and_cap():
     cfg = P.PerceptionConfig(max_points=32)
     state = P.init_state(cfg)
-    rng = np.random.default_rng(3)
     pts = np.stack([np.full(20, 2.0), np.linspace(-2.0, 2.0, 20)], 1)  # 0.21 m apart: 20 voxels
     pts[3] = np.nan
     pts[7] = [np.inf, 1.0]
