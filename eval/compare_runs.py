@@ -9,8 +9,9 @@ reference's per-seed file ``../shared/anchors/neupan_irsim_seeds.json`` (cells m
 several). For each world it prints success / collision / timeout with Wilson intervals, the
 seeds on which the two runs disagree with the exact McNemar p-value, and the ratio of total path
 lengths on the seeds both complete with a bootstrap interval (``mfneupan_jax.sim.stats``). Writes
-the comparison as JSON, the per-seed outcomes and paths as CSV and, per world, a PNG (outcomes
-per seed, path of b against a).
+the comparison as JSON, the per-seed outcomes and paths as CSV, a Markdown table (one row per
+world; the docs' tables are these files) and, per world, a PNG (outcomes per seed, path of b
+against a).
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from mfneupan_jax import cli
 from mfneupan_jax.sim.irsim_env import world_tag
-from mfneupan_jax.sim.stats import compare_episodes
+from mfneupan_jax.sim.stats import compare_episodes, comparison_markdown
 
 
 def _abs(path: str) -> pathlib.Path:
@@ -124,7 +125,9 @@ def main(cfg: DictConfig) -> dict:
         wr.writerow(["world", "seed", "outcome_a", "outcome_b", "path_m_a", "path_m_b"])
         for w, r in res.items():
             wr.writerows([w, *row] for row in r["per_seed"])
-    written = [out, out.with_suffix(".csv")]
+    names = (raw.get("name_a") or pa.stem, raw.get("name_b") or pb.stem)
+    out.with_suffix(".md").write_text(comparison_markdown(res, *names))
+    written = [out, out.with_suffix(".csv"), out.with_suffix(".md")]
     if raw["plot"]:
         from mfneupan_jax.plots import comparison_figure  # noqa: PLC0415
 

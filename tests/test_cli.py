@@ -94,3 +94,25 @@ def test_compare_runs_reads_the_reference_per_seed_file():
     assert len(runs["dyna_non_obs"]) == 100
     assert sum(e["success"] for e in runs["dyna_non_obs"]) == 79
     assert json.loads((ANCHORS / "neupan_irsim_seeds.json").read_text())["cells"][0]["world"]
+
+
+def test_constraints_pin_every_dependency():
+    """The lock pins each dependency of pyproject.toml (and its extras) to one version, and the
+    README and .ci/run install with it."""
+    import tomllib
+
+    deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    names = list(deps["dependencies"])
+    for extra in deps["optional-dependencies"].values():
+        names += extra
+    pins = {}
+    for ln in (ROOT / "constraints.txt").read_text().splitlines():
+        ln = ln.split("#", 1)[0].strip()
+        if ln:
+            name, ver = ln.split("==")
+            pins[name.lower().replace("_", "-")] = ver
+    for d in names:
+        name = d.split(">")[0].split("=")[0].split("<")[0].split("[")[0].strip().lower()
+        assert name in pins, f"{name} is not pinned in constraints.txt"
+    assert "-c constraints.txt" in (ROOT / ".ci" / "run").read_text()
+    assert sim.constraints_mismatch({"jax": pins["jax"], "numpy": "0.0"}) == {"numpy": ["0.0", pins["numpy"]]}

@@ -133,3 +133,18 @@ def test_compare_runs_loads_suite_cells_and_rejects_other_files(tmp_path):
         mod.load_runs(tmp_path / "missing.json", None)
     run = _run_json(tmp_path / "r.json", [_ep(0, "S", 1.0)], world="/w/configs/worlds/corridor.yaml")
     assert list(mod.load_runs(run, None)) == ["corridor"]
+
+
+def test_comparison_markdown_row():
+    from mfneupan_jax.sim.stats import comparison_markdown
+
+    a = [{"seed": s, "success": s < 8, "collision": s >= 8, "timeout": False, "path_length_m": 10.0}
+         for s in range(10)]
+    b = [{"seed": s, "success": True, "collision": False, "timeout": False, "path_length_m": 11.0}
+         for s in range(10)]
+    md = comparison_markdown({"w": compare_episodes(a, b, n_boot=50)}, "base", "new")
+    head, sep, row = md.strip().splitlines()
+    assert "base: success/collision/timeout" in head and sep.startswith("|---")
+    lo, hi = wilson_interval(8, 10)
+    assert row.startswith(f"| w | 10 | 8/2/0 ({lo:.2f}-{hi:.2f}) | 10/0/0 (")
+    assert f"| {mcnemar_exact(0, 2):.3g} | +10.0%" in row and row.endswith("8 seeds |")

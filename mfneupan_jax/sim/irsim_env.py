@@ -259,6 +259,8 @@ register_controller("neupan", _neupan_factory)
 register_controller("neupan_gtvel", _neupan_gtvel_factory)
 # the reference NeuPAN's behaviour (planner/neupan_ref.yaml), the faithful single-frame baseline
 register_controller("neupan_ref", _neupan_factory)
+# the dynamic window approach (planner/dwa.yaml), the classical baseline, imported on first use
+register_controller("dwa", "mfneupan_jax.dwa:irsim_controller")
 # perception + prediction + planner from raw points (issue 3), imported on first use
 register_controller("mfneupan", "mfneupan_jax.multiframe:irsim_controller")
 register_controller("mfneupan_gtvel", "mfneupan_jax.multiframe:irsim_oracle_controller")
@@ -896,13 +898,37 @@ def versions() -> dict[str, str | None]:
     from importlib import metadata  # noqa: PLC0415
     import platform  # noqa: PLC0415
 
-    out: dict[str, str | None] = {"python": platform.python_version()}
-    for pkg in ("ir-sim", "jax", "jaxlib", "numpy", "shapely", "scipy"):
+    out: dict[str, Any] = {"python": platform.python_version()}
+    for pkg in _VERSIONED:
         try:
             out[pkg] = metadata.version(pkg)
         except metadata.PackageNotFoundError:
             out[pkg] = None
+    out["constraints_mismatch"] = constraints_mismatch(out)
     return out
+
+
+_VERSIONED = ("ir-sim", "jax", "jaxlib", "numpy", "shapely", "scipy", "flax", "optax", "mujoco",
+              "mujoco-mjx", "scikit-learn")
+CONSTRAINTS = Path(__file__).resolve().parents[2] / "constraints.txt"
+
+
+def constraints_mismatch(installed: Mapping[str, Any], path: Path = CONSTRAINTS) -> dict | None:
+    """``{package: [installed, pinned]}`` where the installed version differs from the project's
+    lock (``constraints.txt``, which the README's install commands use); ``{}`` when all match,
+    ``None`` when the lock is not there (an installed, non-editable package)."""
+    try:
+        lines = path.read_text().splitlines()
+    except OSError:
+        return None
+    pins = {}
+    for ln in lines:
+        ln = ln.split("#", 1)[0].strip()
+        if "==" in ln:
+            name, ver = ln.split("==", 1)
+            pins[name.strip().lower().replace("_", "-")] = ver.strip()
+    return {k: [v, pins[k]] for k, v in installed.items()
+            if k in pins and v is not None and v != pins[k]}
 
 
 def cpu_name() -> str | None:

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["outcome", "wilson_interval", "mcnemar_exact", "compare_episodes"]
+__all__ = ["outcome", "wilson_interval", "mcnemar_exact", "compare_episodes", "comparison_markdown"]
 
 
 def wilson_interval(k: int, n: int, confidence: float = 0.95) -> tuple[float, float] | None:
@@ -163,3 +163,31 @@ def compare_episodes(
         "per_seed": [(s, outcome(A[s]), outcome(B[s]), float(A[s]["path_length_m"]),
                       float(B[s]["path_length_m"])) for s in seeds],
     }
+
+
+def comparison_markdown(results: Mapping[str, Mapping[str, Any]], name_a: str, name_b: str) -> str:
+    """A Markdown table of :func:`compare_episodes` results, one row per world: seeds, success /
+    collision / timeout of both runs with Wilson intervals, the McNemar p of the success
+    difference, and the path ratio ``b / a - 1`` on the seeds both complete with its interval."""
+    pct = None
+    rows = []
+    for world, r in results.items():
+        pct = int(round(100 * r["confidence"]))
+
+        def cell(c):
+            lo, hi = c["success_rate_ci"]
+            return f"{c['success']}/{c['collision']}/{c['timeout']} ({lo:.2f}-{hi:.2f})"
+
+        p = r["path"]
+        if p["ratio"] is None:
+            path = "-"
+        else:
+            ci = p["ratio_ci"]
+            path = f"{p['ratio']:+.1%}" + (f" ({ci[0]:+.1%} .. {ci[1]:+.1%})" if ci else "")
+            path += f", {len(p['seeds'])} seeds"
+        rows.append(f"| {world} | {len(r['seeds'])} | {cell(r['a'])} | {cell(r['b'])} | "
+                    f"{r['success_p_value']:.3g} | {path} |")
+    head = (f"| world | seeds | {name_a}: success/collision/timeout (success {pct} % CI) | "
+            f"{name_b}: success/collision/timeout (success {pct} % CI) | McNemar p (success) | "
+            f"path {name_b} / {name_a} - 1 ({pct} % bootstrap CI) |")
+    return "\n".join([head, "|---|---|---|---|---|---|", *rows]) + "\n"
