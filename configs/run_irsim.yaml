@@ -14,6 +14,7 @@ defaults:
 world: random_dynamic  # an IR-SIM YAML path, or a shipped world in configs/worlds/ (corridor, random_static, random_dynamic, small)
 route: null            # YAML with ipath.waypoints / ipath.curve_style (reference_planner.yaml format); null: start -> the world's goal
 episodes: 3
+workers: 1             # processes running seeds side by side (same episodes as 1, seed for seed)
 seed_start: 0          # seeds seed_start .. seed_start + episodes - 1
 max_steps: 1000        # steps before an episode is a timeout
 arrive_threshold: 0.1  # success radius around the route end (m), the reference's

@@ -26,7 +26,7 @@ from hydra.utils import get_original_cwd
 from omegaconf import DictConfig, OmegaConf
 
 from mfneupan_jax import cli
-from mfneupan_jax.sim.irsim_env import world_tag
+from mfneupan_jax.sim import world_tag
 from mfneupan_jax.sim.stats import compare_episodes, comparison_markdown
 
 

@@ -33,7 +33,7 @@ def _abs(path: str) -> pathlib.Path:
 
 
 def _irsim_trajectories(world: pathlib.Path, seeds, steps: int):
-    from mfneupan_jax.sim import irsim_env as sim  # noqa: PLC0415 - needs the irsim extra
+    from mfneupan_jax import sim  # noqa: PLC0415 - needs the irsim extra
 
     trajs = []
     for seed in seeds:

@@ -35,7 +35,7 @@ from omegaconf import DictConfig, OmegaConf  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from mfneupan_jax import cli  # noqa: E402
-from mfneupan_jax.sim import irsim_env as sim  # noqa: E402
+from mfneupan_jax import sim  # noqa: E402
 
 log = logging.getLogger(__name__)
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -87,19 +87,14 @@ def main(cfg: DictConfig) -> dict:
         raw["planner"], _abs(raw["route"]) if raw["route"] else None,
         keep=sim.overridden_keys(HydraConfig.get().overrides.task))
 
-    def make_controller():
-        ctrl = sim.make_controller(name, planner_cfg, raw["robot"])
-        if shadows and not hasattr(ctrl, "add_shadow_perception"):
-            raise ValueError(f"shadow_perception needs a multi-frame planner (planner=mfneupan...), not {name!r}")
-        for sname, overrides in shadows.items():
-            ctrl.add_shadow_perception(sname, overrides)
-        return ctrl
-
-    controller = make_controller()  # config errors surface here, before any episode
+    spec = sim.ControllerSpec(name, planner_cfg, raw["robot"], shadows or None)
+    controller = spec.build()  # config errors surface here, before any episode
+    workers = cli.number(raw, "workers", integer=True, minimum=1)
 
     desc = f"{world_tag}/{name}"
     bar = tqdm(total=len(seeds), desc=f"{desc} (compiling...)", unit="ep", disable=not raw["progress_bar"])
-    steps = tqdm(total=settings.max_steps, unit="step", leave=False, disable=not raw["progress_bar"])
+    steps = tqdm(total=settings.max_steps, unit="step", leave=False,
+                 disable=not raw["progress_bar"] or workers > 1)
     log.info("compiling the planner (the first step; later runs load it from the compilation cache)")
     compiled = False
 
@@ -113,18 +108,21 @@ def main(cfg: DictConfig) -> dict:
         steps.update(t - steps.n)
 
     def on_episode(ep: dict) -> None:
+        if workers > 1 and bar.n == 0:
+            bar.set_description(f"{desc} ({workers} workers)")
         bar.update(1)
         bar.set_postfix(seed=ep["seed"], ok=ep["success"], coll=ep["collision"], steps=ep["steps"])
         steps.reset()
 
     report = sim.run_episodes(
         world,
-        lambda: controller,
+        spec if workers > 1 else (lambda: controller),
         seeds,
         route,
         settings,
         on_episode=on_episode,
         on_step=on_step,
+        workers=workers,
     )
     steps.close()
     bar.close()
@@ -136,6 +134,7 @@ def main(cfg: DictConfig) -> dict:
         "route": str(_abs(raw["route"])) if raw["route"] else None,
         "controller": name,
         "seeds": seeds,
+        "workers": workers,
         "max_steps": settings.max_steps,
         "arrive_threshold": settings.arrive_threshold,
         "repair_phantom_returns": settings.repair_phantom_returns,

@@ -28,7 +28,7 @@ from omegaconf import DictConfig, OmegaConf  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from mfneupan_jax import cli  # noqa: E402
-from mfneupan_jax.sim import irsim_env as sim  # noqa: E402
+from mfneupan_jax import sim  # noqa: E402
 
 log = logging.getLogger(__name__)
 ROOT = pathlib.Path(__file__).resolve().parents[1]

@@ -61,11 +61,8 @@ __all__ = [
     "mf_planner_step",
     "bench_perception",
     "MfNeuPAN",
-    "MfNeuPANController",
-    "MfNeuPANOracleController",
     "ShadowPerception",
-    "irsim_controller",
-    "irsim_oracle_controller",
+    "per_input_estimates",
 ]
 
 logger = logging.getLogger(__name__)
@@ -426,7 +423,7 @@ class ShadowPerception:
         out = jax.tree.map(np.asarray, out)
         diag = {"points": out.points[out.mask], "point_velocities": out.velocities[out.mask],
                 "point_track_ids": out.point_track_id[out.mask]}
-        return _per_input(diag, pts_w.shape[0], pts_w)
+        return per_input_estimates(diag, pts_w.shape[0], pts_w)
 
 
 def _check_pose(pose) -> np.ndarray:
@@ -581,7 +578,7 @@ class MfNeuPAN:
         return out, diag
 
 
-def _per_input(diag, n: int, world_points):
+def per_input_estimates(diag, n: int, world_points):
     """Velocity estimate and track id for each of ``n`` input points: those of the nearest
     perceived point (the voxel filter merges near-duplicates; evaluation only)."""
     vel = np.zeros((n, 2))
@@ -592,86 +589,3 @@ def _per_input(diag, n: int, world_points):
     d = np.sum((world_points[:, None, :] - P[None, :, :]) ** 2, axis=-1)
     j = np.argmin(d, axis=1)
     return diag["point_velocities"][j].astype(np.float64), diag["point_track_ids"][j].astype(int)
-
-
-class MfNeuPANController:
-    """IR-SIM controller (``mfneupan_jax.sim.irsim_env`` protocol) around :class:`MfNeuPAN`.
-
-    Uses ``obs.pose`` and ``obs.points`` only (``uses_true_velocities`` is False); it reports
-    per-point velocity estimates and track ids for the runner's RMSE and identity-switch scores.
-    """
-
-    uses_true_velocities = False
-
-    def __init__(self, planner_cfg: Mapping[str, Any], robot_cfg: Mapping[str, Any] | None = None,
-                 checkpoint=None):
-        self.mf = MfNeuPAN.from_dict(planner_cfg, robot_cfg, checkpoint=checkpoint)
-        self.shadows: dict[str, ShadowPerception] = {}
-
-    def add_shadow_perception(self, name: str, overrides: Mapping[str, Any] | None = None) -> None:
-        """Also runs a :class:`ShadowPerception`: this planner's perception config with
-        ``overrides`` (strict keys), on the same scans; :meth:`shadow_estimates` returns its per-point
-        estimates for the runner's scores. Evaluation only."""
-        if overrides is not None and not isinstance(overrides, Mapping):
-            raise ConfigError(f"shadow_perception.{name}: expected a mapping of perception keys, "
-                              f"got {type(overrides).__name__}")
-        base = dataclasses.asdict(self.mf.perception_cfg)
-        cfg = from_dict(PerceptionConfig, {**base, **dict(overrides or {})}, f"shadow_perception.{name}")
-        self.shadows[str(name)] = ShadowPerception(cfg, self.mf.multiframe_cfg.max_input_points)
-
-    def shadow_estimates(self, obs) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-        """Each shadow perception's ``(velocity (N, 2), track id (N,))`` per point of ``obs``
-        (the runner calls it after the timed :meth:`act`, so step times exclude it)."""
-        pts = np.asarray(obs.points, np.float64).reshape(-1, 2)
-        return {k: sh.observe(obs.pose, pts) for k, sh in self.shadows.items()}
-
-    def reset(self, pose, route_waypoints, curve_style, min_radius) -> None:
-        self.mf.set_path(np.asarray(route_waypoints, np.float64), curve_style=curve_style,
-                         min_radius=float(min_radius))
-        self.mf.reset(np.asarray(pose, np.float64))
-        for sh in self.shadows.values():
-            sh.reset()
-
-    def _step(self, obs, pts):
-        return self.mf.step(obs.pose, pts)
-
-    def act(self, obs):
-        from mfneupan_jax.sim.irsim_env import ControlResult  # noqa: PLC0415
-
-        pts = np.asarray(obs.points, np.float64).reshape(-1, 2)
-        out, diag = self._step(obs, pts)
-        vel, ids = _per_input(diag, pts.shape[0], pts)
-        extra = {
-            "stopped": bool(out.stopped),
-            "stall_break": bool(out.stats.stall_break),
-            "min_distance": float(out.min_distance),
-            "opt_states": np.asarray(out.opt_states),
-            "ref_states": np.asarray(out.ref_states),
-            "point_velocities": vel,
-            "point_track_ids": ids,
-            "n_tracks": int(diag["counters"]["n_tracks"]),
-            "multiframe_points": int(diag["multiframe_points"].shape[0]),
-        }
-        return ControlResult(np.asarray(out.action, np.float64), bool(out.arrived), extra)
-
-
-class MfNeuPANOracleController(MfNeuPANController):
-    """Oracle ablation (``planner=mfneupan_gtvel``, simulation only): :class:`MfNeuPANController`
-    with the simulator's true point velocities in place of the estimated ones
-    (``MfNeuPAN.step(true_velocities=...)``); clustering, tracking, history and the planner are
-    unchanged. It measures how much of the remaining failure is velocity estimation error."""
-
-    uses_true_velocities = True
-
-    def _step(self, obs, pts):
-        return self.mf.step(obs.pose, pts, true_velocities=obs.velocities)
-
-
-def irsim_controller(planner_cfg, robot_cfg=None):
-    """Registry factory for ``planner=mfneupan`` (``"mfneupan_jax.multiframe:irsim_controller"``)."""
-    return MfNeuPANController(planner_cfg, robot_cfg)
-
-
-def irsim_oracle_controller(planner_cfg, robot_cfg=None):
-    """Registry factory for ``planner=mfneupan_gtvel`` (true velocities; evaluation only)."""
-    return MfNeuPANOracleController(planner_cfg, robot_cfg)

@@ -12,7 +12,7 @@ import pytest
 from mfneupan_jax import cli
 from mfneupan_jax.config import ConfigError, from_dict
 from mfneupan_jax.planner import PlannerConfig
-from mfneupan_jax.sim import irsim_env as sim
+from mfneupan_jax import sim
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 ANCHORS = ROOT.parent / "shared" / "anchors"

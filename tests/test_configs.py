@@ -10,7 +10,7 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 from mfneupan_jax.config import ConfigError
-from mfneupan_jax.sim import irsim_env as sim
+from mfneupan_jax import sim
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mfneupan_jax.sim import irsim_env as ie
+from mfneupan_jax import sim as ie
+from mfneupan_jax.sim import irsim_env
 
 pytest.importorskip("irsim")
 
@@ -104,7 +105,7 @@ def test_irsim_scan_lands_on_wall(tmp_path):
     world.write_text(WALL_WORLD)
     env = ie.make_env(world, seed=0)
     try:
-        pose, pts, vel, _ = ie._observe(env)
+        pose, pts, vel, _ = irsim_env._observe(env)
         assert len(pts) > 30
         np.testing.assert_allclose(pts[:, 0], 6.0, atol=1e-9)
         np.testing.assert_allclose(vel, 0.0)
@@ -127,9 +128,9 @@ def test_irsim_true_point_velocities_dynamic_world():
     try:
         moving = 0
         for _ in range(30):
-            _, pts, vel, _ = ie._observe(env)
+            _, pts, vel, _ = irsim_env._observe(env)
             if len(pts):
-                own = ie._point_owner(env, pts)
+                own = irsim_env._point_owner(env, pts)
                 geoms = np.asarray([env.obstacle_list[k].geometry for k in own], dtype=object)
                 assert np.max(shapely.distance(shapely.points(pts), geoms)) < 1e-6
                 true_v = np.stack([env.obstacle_list[k].velocity_xy.reshape(2) for k in own])
@@ -167,8 +168,8 @@ def test_phantom_returns_of_repeated_vertex_are_repaired(tmp_path):
     env = ie.make_env(world, seed=0)
     try:
         square = shapely.box(3, 4, 5, 6)
-        _, raw, _, n_raw = ie._observe(env, repair=False)
-        _, pts, vel, n_rep = ie._observe(env, repair=True)
+        _, raw, _, n_raw = irsim_env._observe(env, repair=False)
+        _, pts, vel, n_rep = irsim_env._observe(env, repair=True)
         assert n_raw == 0 and n_rep > 0
         assert shapely.distance(shapely.points(raw), square).max() > 1.0  # the simulator's phantoms
         assert len(pts) > 5 and shapely.distance(shapely.points(pts), square).max() < 1e-9
@@ -229,7 +230,7 @@ def test_shipped_worlds_build(name):
     try:
         assert env.robot.lidar.number == 100 and env.robot.lidar.range_max == 10
         assert np.isclose(env.robot.lidar.angle_range, math.pi, atol=1e-6)
-        assert ie._clearance(env) > 1.0  # nothing spawns on the robot
+        assert irsim_env._clearance(env) > 1.0  # nothing spawns on the robot
         env.step(np.zeros((2, 1)))
     finally:
         env.end(0)
@@ -419,6 +420,33 @@ def test_short_episode_real_planner_and_gtvel_config():
     ep = report["episodes"][0]
     assert ep["success"] and not ep["collision"], ep
     assert 7.9 < ep["path_length_m"] < 9.0 and ep["min_clearance_m"] > 1.0
+
+
+_TIMING_KEYS = ("step_ms_median", "step_ms_p95", "step_ms_first", "step_ms_median_after_first",
+                "step_ms_p95_after_first")
+
+
+def test_workers_give_the_sequential_episodes():
+    """run_episodes(workers=2) runs the seeds in two processes: the same episodes, seed for seed,
+    in the order of the seeds (timings aside); workers > 1 needs a picklable ControllerSpec."""
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base=None):
+        base = compose(config_name="run_irsim", overrides=["world=random_dynamic", "planner=neupan"])
+    spec = ie.ControllerSpec("neupan", OmegaConf.to_container(base.planner, resolve=True),
+                             OmegaConf.to_container(base.robot, resolve=True))
+    world = ie.resolve_world("random_dynamic", WORLDS)
+    settings = ie.EpisodeSettings(max_steps=25)
+    seen = []
+    par = ie.run_episodes(world, spec, [2, 0, 1], settings=settings, workers=2,
+                          on_episode=lambda e: seen.append(e["seed"]))
+    seq = ie.run_episodes(world, spec, [2, 0, 1], settings=settings)
+    strip = lambda eps: [{k: v for k, v in e.items() if k not in _TIMING_KEYS} for e in eps]  # noqa: E731
+    assert [e["seed"] for e in par["episodes"]] == [2, 0, 1] and sorted(seen) == [0, 1, 2]
+    assert strip(par["episodes"]) == strip(seq["episodes"])
+    with pytest.raises(ValueError, match="ControllerSpec"):
+        ie.run_episodes(world, spec.build, [0, 1], settings=settings, workers=2)
 
 
 def test_with_lidar_patches_only_the_robot_lidar(tmp_path):

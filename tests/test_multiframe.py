@@ -254,7 +254,7 @@ def test_oracle_controller_feeds_true_velocities_and_registry():
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
-    from mfneupan_jax.sim import irsim_env as ie
+    from mfneupan_jax import sim as ie
 
     configs = pathlib.Path(__file__).resolve().parents[1] / "configs"
     with initialize_config_dir(config_dir=str(configs), version_base=None):
@@ -289,7 +289,7 @@ def test_shadow_perception_watches_the_same_scans():
     from omegaconf import OmegaConf
 
     from mfneupan_jax.config import ConfigError
-    from mfneupan_jax.sim import irsim_env as ie
+    from mfneupan_jax import sim as ie
 
     configs = pathlib.Path(__file__).resolve().parents[1] / "configs"
     with initialize_config_dir(config_dir=str(configs), version_base=None):

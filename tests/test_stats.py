@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy import stats as sps
 
-from mfneupan_jax.sim import irsim_env as sim
+from mfneupan_jax import sim
 from mfneupan_jax.sim.stats import compare_episodes, mcnemar_exact, wilson_interval
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]

@@ -1,53 +1,49 @@
-"""Closed-loop simulation: the IR-SIM adapter, batched MJX rollouts (:mod:`mfneupan_jax.sim.mjx_env`,
-imported on its own) and result statistics (:mod:`mfneupan_jax.sim.stats`).
+"""Closed-loop simulation: the IR-SIM adapter (:mod:`~mfneupan_jax.sim.irsim_env`), the controllers
+and their registry (:mod:`~mfneupan_jax.sim.controllers`), the episode loop
+(:mod:`~mfneupan_jax.sim.episodes`), its metrics (:mod:`~mfneupan_jax.sim.metrics`) and result
+statistics (:mod:`~mfneupan_jax.sim.stats`); batched MJX rollouts
+(:mod:`~mfneupan_jax.sim.mjx_env`) are imported on their own.
 
 IR-SIM and MuJoCo themselves are imported only when an env is built.
 """
 
-from mfneupan_jax.sim.irsim_env import (
+from mfneupan_jax.sim.controllers import (
     CONTROLLERS,
-    ControlResult,
     Controller,
-    EpisodeSettings,
+    ControlResult,
+    DWAController,
+    MfNeuPANController,
+    MfNeuPANOracleController,
     Observation,
     PlannerController,
+    make_controller,
+    overridden_keys,
+    register_controller,
+    route_planner_settings,
+    with_route_settings,
+)
+from mfneupan_jax.sim.episodes import ControllerSpec, EpisodeSettings, run_episode, run_episodes
+from mfneupan_jax.sim.irsim_env import (
     Route,
     build_route,
-    format_table,
+    constraints_mismatch,
+    cpu_name,
     load_route,
-    make_controller,
     make_env,
-    register_controller,
     resolve_world,
+    scan_to_world_points,
+    versions,
     with_lidar,
     world_tag,
-    run_episode,
-    run_episodes,
-    scan_to_world_points,
-    summarize,
-    table_rows,
 )
+from mfneupan_jax.sim.metrics import format_table, summarize, table_rows
 
 __all__ = [
-    "CONTROLLERS",
-    "ControlResult",
-    "Controller",
-    "EpisodeSettings",
-    "Observation",
-    "PlannerController",
-    "Route",
-    "build_route",
-    "format_table",
-    "load_route",
-    "make_controller",
-    "make_env",
-    "register_controller",
-    "resolve_world",
-    "with_lidar",
-    "world_tag",
-    "run_episode",
-    "run_episodes",
-    "scan_to_world_points",
-    "summarize",
-    "table_rows",
+    "CONTROLLERS", "Controller", "ControlResult", "DWAController", "MfNeuPANController",
+    "MfNeuPANOracleController", "Observation", "PlannerController", "make_controller",
+    "overridden_keys", "register_controller", "route_planner_settings", "with_route_settings",
+    "ControllerSpec", "EpisodeSettings", "run_episode", "run_episodes",
+    "Route", "build_route", "constraints_mismatch", "cpu_name", "load_route", "make_env",
+    "resolve_world", "scan_to_world_points", "versions", "with_lidar", "world_tag",
+    "format_table", "summarize", "table_rows",
 ]

@@ -1,0 +1,274 @@
+"""The paper's Tables I-III (MfNeuPAN Sec. IV-A) on its four test cases, in IR-SIM (CPU).
+
+    python eval/paper_tables.py                                  # 100 seeds per cell
+    python eval/paper_tables.py workers=2 episodes=20 out_dir=results/paper
+    python eval/paper_tables.py episodes=1 max_steps=5 'tables.I.cases=[case1]'
+
+Table I: single frame (``neupan_ref``) vs multi-frame (``mfneupan``); Table II: ``mfneupan`` with
+``prediction=none|constant_velocity|gmm``; Table III: ``dwa``, ``neupan_ref``, ``mfneupan`` (the
+RDA planner is left out). Tables, cases (``configs/suite/paper.yaml``) and planner variants are
+config lists (``configs/paper_tables.yaml``); a variant whose planner is not available is left
+out with a note. Each (case, variant) cell runs once over seeds ``seed_start ..``, however many
+tables show it; ``workers=N`` runs cells in N spawned processes, each building its own
+controller (the episodes are the same as with one). Per cell: outcomes with Wilson intervals,
+the successes' mean path with a bootstrap interval, the paper's number beside it; per pair of a
+table's planners: McNemar p and the path ratio on the seeds both complete
+(``mfneupan_jax.sim.paper``). Writes ``paper_tables.json`` (every episode), ``paper_tables.md``
+and ``paper_tables.png`` to ``out_dir`` (default: the hydra run directory).
+"""
+
+from __future__ import annotations
+
+import os
+
+# One XLA/BLAS thread per process: set before jax/numpy are imported (as run_irsim.py).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+import json  # noqa: E402
+import logging  # noqa: E402
+import multiprocessing  # noqa: E402
+import pathlib  # noqa: E402
+import queue as queue_lib  # noqa: E402
+import shlex  # noqa: E402
+import time  # noqa: E402
+
+import hydra  # noqa: E402
+from hydra.core.hydra_config import HydraConfig  # noqa: E402
+from hydra.errors import HydraException  # noqa: E402
+from hydra.utils import get_original_cwd  # noqa: E402
+from omegaconf import DictConfig, OmegaConf  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from mfneupan_jax import cli  # noqa: E402
+from mfneupan_jax import sim  # noqa: E402
+from mfneupan_jax.sim import paper  # noqa: E402
+from mfneupan_jax.sim.stats import outcome  # noqa: E402
+
+log = logging.getLogger(__name__)
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+PLANNER_DIR = ROOT / "configs" / "planner"
+
+
+def _abs(path: str, base: pathlib.Path) -> pathlib.Path:
+    p = pathlib.Path(path).expanduser()
+    return p if p.is_absolute() else base / p
+
+
+def unavailable(planner: str) -> str | None:
+    """Why planner option ``planner`` cannot run here (``None``: it can)."""
+    if not (PLANNER_DIR / f"{planner}.yaml").is_file():
+        return f"no configs/planner/{planner}.yaml"
+    if planner not in sim.CONTROLLERS:
+        return f"no controller registered as {planner!r}"
+    return None
+
+
+def planner_config(planner: str, overrides: list[str]) -> dict:
+    """The ``planner`` of run_irsim.py's composition with ``planner=<planner>`` and ``overrides``
+    (``prediction=gmm`` ...). Called inside the hydra app, whose search path compose reuses."""
+    try:
+        cfg = hydra.compose(config_name="run_irsim", overrides=[f"planner={planner}", *overrides])
+    except HydraException as e:
+        raise ValueError(f"planner={planner} {' '.join(overrides)}: {str(e).splitlines()[0]}") from None
+    return OmegaConf.to_container(cfg.planner, resolve=True)
+
+
+def run_cell(job: dict, on_step=None, on_episode=None) -> dict:
+    """The episodes of one cell with a controller built for it -> {episodes, summary, wall_s}."""
+    t0 = time.perf_counter()
+    route = sim.load_route(job["route"]) if job["route"] else None
+    report = sim.run_episodes(
+        job["world"], sim.ControllerSpec(job["controller"], job["planner"], job["robot"]),
+        job["seeds"], route, sim.EpisodeSettings(**job["settings"]),
+        on_episode=on_episode, on_step=on_step)
+    report["wall_s"] = time.perf_counter() - t0
+    return report
+
+
+_EVENTS = None  # a worker process's queue to the parent (progress only)
+
+
+def _init_worker(events) -> None:
+    global _EVENTS
+    _EVENTS = events
+    cli.setup()
+
+
+def _worker_cell(index: int, job: dict) -> dict:
+    first = [True]
+
+    def on_step(t):
+        if first[0]:
+            first[0] = False
+            _EVENTS.put(("step", index, None))
+
+    return run_cell(job, on_step, lambda ep: _EVENTS.put(("episode", index, outcome(ep))))
+
+
+def _command(overrides) -> str:
+    return " ".join(["python eval/paper_tables.py", *(shlex.quote(str(o)) for o in overrides)])
+
+
+@hydra.main(version_base=None, config_path="../configs", config_name="paper_tables")
+@cli.user_errors
+def main(cfg: DictConfig) -> dict:
+    cli.setup()
+    t_start = time.perf_counter()
+    raw = OmegaConf.to_container(cfg, resolve=True)
+    for key, kw in (("episodes", dict(integer=True, minimum=1)), ("seed_start", dict(integer=True, minimum=0)),
+                    ("max_steps", dict(integer=True, minimum=1)), ("arrive_threshold", dict(positive=True)),
+                    ("workers", dict(integer=True, minimum=1)), ("confidence", dict(positive=True)),
+                    ("n_boot", dict(integer=True, minimum=0))):
+        cli.number(raw, key, **kw)
+    if not raw["confidence"] < 1:
+        raise cli.UserError(f"confidence={raw['confidence']!r}: expected a number in (0, 1)")
+    worlds = {w["name"]: w for w in raw["suite"]["worlds"]}
+    variants = raw["variants"] or {}
+    tables = paper.check_tables(raw["tables"] or {}, worlds, variants)
+
+    # planner variants: compose each once; an unavailable planner is left out with a note
+    used = list(dict.fromkeys(col["variant"] for t in tables for col in t["columns"]))
+    skipped, composed = {}, {}
+    for v in used:
+        spec = variants[v]
+        reason = unavailable(str(spec["planner"]))
+        if reason:
+            skipped[v] = reason
+            log.warning("variant %s left out: %s", v, reason)
+            continue
+        composed[v] = planner_config(str(spec["planner"]), [str(o) for o in spec.get("overrides") or []])
+
+    seeds = list(range(int(raw["seed_start"]), int(raw["seed_start"]) + int(raw["episodes"])))
+    settings = {"max_steps": int(raw["max_steps"]), "arrive_threshold": float(raw["arrive_threshold"]),
+                "log_level": str(raw["log_level"])}
+    routes = {c: str(_abs(w["route"], ROOT)) if w.get("route") else None for c, w in worlds.items()}
+
+    def config_of(case, v):
+        if v not in composed:
+            return None
+        return str(variants[v]["planner"]), sim.with_route_settings(composed[v], routes[case])
+
+    cells_needed, cell_of = paper.plan_cells(tables, config_of)
+    jobs = [{**c, "overrides": {v: [str(o) for o in variants[v].get("overrides") or []] for v in c["variants"]},
+             "world": str(sim.resolve_world(_abs(worlds[c["case"]]["world"], ROOT), ROOT / "configs" / "worlds")),
+             "route": routes[c["case"]], "robot": raw["robot"], "seeds": seeds, "settings": settings}
+            for c in cells_needed]
+    for ctrl, pcfg in {(j["controller"], json.dumps(j["planner"], sort_keys=True)): None for j in jobs}:
+        sim.ControllerSpec(ctrl, json.loads(pcfg), raw["robot"]).build()  # config errors surface now
+
+    out_dir = _abs(raw["out_dir"], pathlib.Path(get_original_cwd())) if raw["out_dir"] else pathlib.Path(
+        HydraConfig.get().runtime.output_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    command = _command(HydraConfig.get().overrides.task)
+
+    total = sum(len(j["seeds"]) for j in jobs)
+    bar = tqdm(total=total, desc="paper tables (compiling...)", unit="ep", disable=not raw["progress_bar"])
+    log.info("%d cells x %d seeds; compiling the planners (the first step of each)", len(jobs), len(seeds))
+    compiled = False
+
+    def on_step(_t=None):
+        nonlocal compiled
+        if not compiled:  # the first step compiled: the rate from now on excludes it
+            compiled = True
+            bar.set_description("paper tables")
+            bar.reset()
+            bar.update(0)
+
+    def on_outcome(result: str, index: int):
+        bar.update(1)
+        bar.set_postfix(case=jobs[index]["case"], planner="/".join(jobs[index]["variants"]), last=result)
+
+    workers = min(int(raw["workers"]), max(1, len(jobs)))
+    results: list[dict] = [None] * len(jobs)
+    if workers == 1:
+        for i, job in enumerate(jobs):
+            results[i] = run_cell(job, on_step, lambda ep, i=i: on_outcome(outcome(ep), i))
+    else:
+        ctx = multiprocessing.get_context("spawn")
+        events = ctx.Queue()
+        with ctx.Pool(workers, initializer=_init_worker, initargs=(events,)) as pool:
+            pending = [pool.apply_async(_worker_cell, (i, job)) for i, job in enumerate(jobs)]
+            while True:
+                try:
+                    kind, i, payload = events.get(timeout=0.5)
+                except queue_lib.Empty:
+                    if all(p.ready() for p in pending):
+                        break
+                    continue
+                if kind == "step":
+                    on_step()
+                else:
+                    on_outcome(payload, i)
+            results = [p.get() for p in pending]  # re-raises a worker's error
+            while True:  # progress messages still in flight
+                try:
+                    kind, i, payload = events.get(timeout=0.2)
+                except queue_lib.Empty:
+                    break
+                if kind == "episode":
+                    on_outcome(payload, i)
+    bar.close()
+
+    cells = []
+    for job, rep in zip(jobs, results):
+        s = rep["summary"]
+        cells.append({**{k: job[k] for k in ("case", "variants", "controller", "overrides", "world", "route",
+                                              "planner", "seeds")},
+                      "wall_s": rep["wall_s"], "s_per_episode": rep["wall_s"] / max(1, len(job["seeds"])),
+                      "step_ms_median": s.get("step_ms_median"), "step_ms_p95": s.get("step_ms_p95"),
+                      "summary": s, "episodes": rep["episodes"]})
+
+    def episodes_of(case, variant):
+        i = cell_of.get((case, variant))
+        return None if i is None else cells[i]["episodes"]
+
+    paper_case = {name: w.get("paper_case") for name, w in worlds.items()}
+    conf, n_boot = float(raw["confidence"]), int(raw["n_boot"])
+    results_tables = [paper.table_result(t, episodes_of, paper_case, conf, n_boot) for t in tables]
+    run_time = time.perf_counter() - t_start
+
+    def composition(v):
+        o = variants[v].get("overrides") or []
+        pred = ((composed.get(v) or {}).get("prediction") or {}).get("mode")
+        return (f"`{v}` = planner={variants[v]['planner']}" + (f" {' '.join(o)}" if o else "")
+                + (f" (prediction mode {pred})" if pred else ""))
+
+    names = ", ".join(t["name"] for t in tables)
+    md = [f"# The paper's Table(s) {names} on suite `{raw['suite']['name']}`", "",
+          f"{len(seeds)} seeds per cell ({seeds[0]}..{seeds[-1]}), max_steps {settings['max_steps']}, "
+          f"success within {settings['arrive_threshold']} m of the route end without a collision; "
+          f"route optimum {paper.ROUTE_OPTIMUM_M} m. Paper values: path length (m) or {paper.FAIL}.", ""]
+    for t, r in zip(tables, results_tables):
+        vs = list(dict.fromkeys(col["variant"] for col in t["columns"]))
+        notes = ["Planners: " + "; ".join(composition(v) for v in vs) + "."]
+        notes += [f"`{v}` is left out: {skipped[v]}." for v in vs if v in skipped]
+        md += [paper.markdown_table(r, command, notes), ""]
+    md += ["### Run time", "", f"`{command}`: {run_time:.0f} s wall in all, {workers} worker(s), "
+           f"{sim.cpu_name() or 'unknown CPU'}.", "",
+           "| case | planner(s) | episodes | steps | wall s | s per episode | planner step ms median "
+           "| first step s (compile) |",
+           "|---|---|---|---|---|---|---|---|"]
+    for c in cells:
+        ms = "-" if c["step_ms_median"] is None else f"{c['step_ms_median']:.2f}"
+        first = c["episodes"][0].get("step_ms_first") if c["episodes"] else None
+        md.append(f"| {c['case']} | {', '.join(c['variants'])} | {len(c['seeds'])} "
+                  f"| {sum(e['steps'] for e in c['episodes'])} | {c['wall_s']:.0f} | {c['s_per_episode']:.1f} "
+                  f"| {ms} | {'-' if first is None else f'{first / 1e3:.1f}'} |")
+    (out_dir / "paper_tables.md").write_text("\n".join(md) + "\n")
+    report = {"command": command, "run_time_s": run_time, "workers": workers,
+              "settings": {"seeds": seeds, **settings, "confidence": conf, "n_boot": n_boot,
+                           "suite": raw["suite"], "variants": variants, "robot": raw["robot"]},
+              "skipped": skipped, "tables": results_tables, "cells": cells,
+              "versions": sim.versions(), "cpu": sim.cpu_name()}
+    (out_dir / "paper_tables.json").write_text(json.dumps(report, indent=1))
+    paper.results_figure(results_tables, title=f"paper tables, {len(seeds)} seeds per cell").savefig(
+        out_dir / "paper_tables.png", dpi=110)
+    print("\n".join(md))
+    print(f"wrote {out_dir / 'paper_tables.json'}, paper_tables.md, paper_tables.png")
+    return {"run_time_s": run_time}
+
+
+if __name__ == "__main__":
+    main()
