@@ -1,0 +1,62 @@
+# The paper's Tables I-III (MfNeuPAN Sec. IV-A) on its four test cases (suite=paper):
+#   python eval/paper_tables.py                       # 100 seeds per cell, one process
+#   python eval/paper_tables.py workers=2 episodes=20 out_dir=results/paper
+#   python eval/paper_tables.py tables.II.cases=[case1,case2]   # the cases the paper's table lists
+# Each (case, planner variant) cell runs once, however many tables show it (cells whose composed
+# planner configs are identical share their episodes). Writes paper_tables.json (every episode),
+# paper_tables.md and paper_tables.png to out_dir (default: the hydra run directory).
+defaults:
+  - suite: paper
+  - robot: diff
+  - _self_
+
+episodes: 100          # seeds seed_start .. seed_start + episodes - 1 per cell (all cases)
+seed_start: 0
+max_steps: 2500        # a 97.5 m route at 4 m/s is 250-400 steps; detours and waits take more
+arrive_threshold: 0.1  # success radius around the route end (m), as run_irsim.py
+workers: 1             # processes running cells in parallel (spawned; results identical to 1)
+confidence: 0.95       # Wilson and bootstrap intervals
+n_boot: 2000           # bootstrap resamples (seeded: deterministic)
+out_dir: null          # default: the hydra run directory
+progress_bar: true
+log_level: ERROR       # IR-SIM's own logger
+
+# Planner variants: a configs/planner option plus overrides of run_irsim.py's composition
+# (`prediction=...` picks planner=mfneupan's prediction group, `planner.ref_speed=5`, ...).
+# A variant whose planner is not available (no configs/planner/<planner>.yaml or no registered
+# controller) is left out of the tables with a note.
+variants:
+  neupan_ref: {planner: neupan_ref, overrides: []}   # the reference NeuPAN (single frame)
+  mfneupan: {planner: mfneupan, overrides: []}       # this project's default: prediction=none
+  mfneupan_none: {planner: mfneupan, overrides: [prediction=none]}
+  mfneupan_cv: {planner: mfneupan, overrides: [prediction=constant_velocity]}
+  mfneupan_gmm: {planner: mfneupan, overrides: [prediction=gmm]}
+  dwa: {planner: dwa, overrides: []}
+
+# Tables: suite case names, and per column a variant and the paper's column it stands beside
+# (mfneupan_jax.sim.paper.PAPER_TABLES; null: none). The paper lists cases 1-2 only in Tables II
+# and III; here every table runs on all four cases.
+tables:
+  I:
+    title: single frame (NeuPAN) vs multi-frame (MfNeuPAN)
+    cases: [case1, case2, case3, case4]
+    columns:
+      - {variant: neupan_ref, paper: NeuPAN}
+      - {variant: mfneupan, paper: MfNeuPAN}
+    left_out: []
+  II:
+    title: prediction methods (MfNeuPAN)
+    cases: [case1, case2, case3, case4]
+    columns:
+      - {variant: mfneupan_none, paper: No Prediction}
+      - {variant: mfneupan_cv, paper: Constant Velocity Model}
+      - {variant: mfneupan_gmm, paper: GMM Model}
+    left_out: []
+  III:
+    title: other local planners
+    cases: [case1, case2, case3, case4]
+    columns:
+      - {variant: dwa, paper: DWA}
+      - {variant: neupan_ref, paper: NeuPAN}
+      - {variant: mfneupan, paper: MfNeuPAN}
+    left_out: [RDA Planner]   # no RDA planner in this project

@@ -1,0 +1,244 @@
+"""The paper's test cases (configs/worlds/paper_case*.yaml), the table helpers
+(mfneupan_jax.sim.paper) and the eval/paper_tables.py entry point."""
+
+import functools
+import itertools
+import json
+import math
+import pathlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import yaml
+
+from mfneupan_jax.sim import irsim_env as ie
+from mfneupan_jax.sim import paper
+from mfneupan_jax.sim.stats import mcnemar_exact
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+WORLDS = ROOT / "configs" / "worlds"
+CASES = [1, 2, 3, 4]
+START, GOAL = (0.0, 20.0), (97.5, 20.0)
+
+
+def _world(k):
+    return WORLDS / f"paper_case{k}.yaml"
+
+
+def _route(k):
+    return WORLDS / "routes" / f"paper_case{k}.yaml"
+
+
+# ---------------------------------------------------------------------------- worlds and routes
+
+
+@pytest.mark.parametrize("k", CASES)
+def test_case_world_and_route_build(k):
+    raw = yaml.safe_load(_world(k).read_text())
+    robot = raw["robot"][0]
+    assert robot["shape"] == {"name": "rectangle", "length": 1.6, "width": 2.0}
+    assert robot["sensors"][0]["has_velocity"] is True
+    route = ie.load_route(_route(k))
+    length = float(np.sum(np.linalg.norm(np.diff(route.waypoints[:, :2], axis=0), axis=1)))
+    assert length == pytest.approx(paper.ROUTE_OPTIMUM_M)
+    np.testing.assert_allclose(route.waypoints[0], robot["state"])
+    np.testing.assert_allclose(route.waypoints[-1], robot["goal"])
+    env = ie.make_env(_world(k), seed=0)
+    try:
+        assert env.robot.lidar.number == 100 and env.robot.lidar.range_max == 10
+        assert np.isclose(env.robot.lidar.angle_range, math.pi, atol=1e-6)
+        assert any(o.static for o in env.obstacle_list) and any(not o.static for o in env.obstacle_list)
+        full = ie.build_route(ie._robot_pose(env), env.robot.goal, route)
+        assert full.waypoints.shape == (2, 3)  # the route's first waypoint is the start
+        env.step(np.zeros((2, 1)))
+    finally:
+        env.end(0)
+
+
+@functools.cache
+def _scene(k, seed):
+    """(total obstacle area, distance of the nearest obstacle to the start and to the goal)."""
+    import shapely  # noqa: PLC0415 - comes with irsim
+
+    env = ie.make_env(_world(k), seed=seed)
+    try:
+        geoms = [o.geometry for o in env.obstacle_list]
+        area = sum(g.area for g in geoms)
+        d_start = min(g.distance(shapely.Point(*START)) for g in geoms)
+        d_goal = min(g.distance(shapely.Point(*GOAL)) for g in geoms)
+        return area, d_start, d_goal, ie._clearance(env)
+    finally:
+        env.end(0)
+
+
+@pytest.mark.parametrize("k", CASES)
+def test_start_and_goal_clear_zones(k):
+    for seed in range(5):
+        _, d_start, d_goal, clearance = _scene(k, seed)
+        assert d_start > 4.0 and d_goal > 4.0, (k, seed)
+        assert clearance > 3.0
+
+
+def test_difficulty_rises_with_the_case():
+    areas = [np.mean([_scene(k, s)[0] for s in range(5)]) for k in CASES]
+    assert all(a < b for a, b in itertools.pairwise(areas)), areas
+    counts = [sum(int(g["number"]) for g in yaml.safe_load(_world(k).read_text())["obstacle"]) for k in CASES]
+    assert all(a < b for a, b in itertools.pairwise(counts)), counts
+
+
+# ---------------------------------------------------------------------------- table helpers
+
+
+def _ep(seed, result, path=0.0):
+    return {"seed": seed, "success": result == "success", "collision": result == "collision",
+            "timeout": result == "timeout", "path_length_m": path}
+
+
+# a: seeds 0-3 success (100, 102, 104), collision; b: success, timeout, success (101, 99), success (105)
+EPS_A = [_ep(0, "success", 100.0), _ep(1, "success", 102.0), _ep(2, "success", 104.0), _ep(3, "collision", 20.0)]
+EPS_B = [_ep(0, "success", 101.0), _ep(1, "timeout", 30.0), _ep(2, "success", 99.0), _ep(3, "success", 105.0)]
+
+
+def test_cell_stats_by_hand():
+    s = paper.cell_stats(EPS_A, n_boot=2000, seed=0)
+    assert (s["episodes"], s["success"], s["collision"], s["timeout"], s["path_n"]) == (4, 3, 1, 0, 3)
+    # Wilson 95 %, z = 1.959964: 3/4 -> (0.3006, 0.9544), 1/4 -> (0.0456, 0.6994), 0/4 -> (0, 0.4899)
+    np.testing.assert_allclose(s["success_ci"], [0.30064, 0.95441], atol=1e-4)
+    np.testing.assert_allclose(s["collision_ci"], [0.04559, 0.69936], atol=1e-4)
+    np.testing.assert_allclose(s["timeout_ci"], [0.0, 0.48990], atol=1e-4)
+    assert s["path_mean_m"] == pytest.approx(102.0)
+    lo, hi = s["path_ci_m"]
+    assert 100.0 <= lo < 102.0 < hi <= 104.0
+    # resampling three values: 1 of the 27 equally likely resamples is (100, 100, 100), more than
+    # 2.5 %, so the interval's ends are the extreme means 100 and 104
+    assert (lo, hi) == (100.0, 104.0)
+    assert paper.bootstrap_mean_interval([101.5]) == (101.5, 101.5)
+    assert paper.bootstrap_mean_interval([]) is None
+    assert paper.bootstrap_mean_interval([1.0, 3.0], seed=3) == paper.bootstrap_mean_interval([1.0, 3.0], seed=3)
+    none = paper.cell_stats([_ep(0, "timeout")])
+    assert none["path_mean_m"] is None and none["path_ci_m"] is None
+
+
+def test_paper_values():
+    assert paper.paper_value("I", "MfNeuPAN", 4) == 125.20
+    assert paper.paper_value("I", "NeuPAN", 4) == paper.FAIL
+    assert paper.paper_value("II", "GMM Model", 3) is None  # the paper's Table II has cases 1-2
+    assert paper.paper_value("III", None, 1) is None
+    with pytest.raises(KeyError, match="no column"):
+        paper.paper_value("III", "TEB", 1)
+
+
+def test_check_tables_and_plan_cells():
+    tables = paper.check_tables(
+        {"I": {"cases": ["case1", "case2"], "columns": [{"variant": "ref", "paper": "NeuPAN"},
+                                                        {"variant": "mf", "paper": "MfNeuPAN"}]},
+         "II": {"cases": ["case1"], "columns": [{"variant": "mf_none", "paper": "No Prediction"},
+                                                {"variant": "dwa", "paper": None}]}},
+        cases={"case1", "case2"}, variants={"ref", "mf", "mf_none", "dwa"})
+    assert [t["name"] for t in tables] == ["I", "II"]
+    for bad, match in [({"IV": {"cases": ["case1"], "columns": []}}, "the paper has tables"),
+                       ({"I": {"cases": ["case7"], "columns": [{"variant": "mf"}]}}, "case7"),
+                       ({"I": {"cases": ["case1"], "columns": [{"variant": "teb"}]}}, "unknown variant 'teb'"),
+                       ({"I": {"cases": ["case1"], "columns": [{"variant": "mf", "paper": "GMM Model"}]}},
+                        "no column 'GMM Model'"),
+                       ({"I": {"cases": ["case1"], "columns": []}}, "non-empty columns")]:
+        with pytest.raises(ValueError, match=match):
+            paper.check_tables(bad, {"case1"}, {"mf"})
+
+    # mf and mf_none compose to the same config: one shared cell per case; dwa cannot run
+    def config_of(case, v):
+        return None if v == "dwa" else (("neupan_ref", {"a": 1}) if v == "ref" else ("mfneupan", {"p": "none"}))
+
+    cells, cell_of = paper.plan_cells(tables, config_of)
+    assert [(c["case"], c["variants"]) for c in cells] == [
+        ("case1", ["ref"]), ("case1", ["mf", "mf_none"]), ("case2", ["ref"]), ("case2", ["mf"])]
+    assert cell_of[("case1", "mf_none")] == cell_of[("case1", "mf")] == 1
+    assert ("case1", "dwa") not in cell_of
+
+
+def _synthetic():
+    spec = {"name": "I", "title": "single vs multi", "cases": ["case1"],
+            "columns": [{"variant": "a", "paper": "NeuPAN"}, {"variant": "b", "paper": "MfNeuPAN"},
+                        {"variant": "c", "paper": None}],
+            "left_out": []}
+    cells = {("case1", "a"): EPS_A, ("case1", "b"): EPS_B}
+    return paper.table_result(spec, lambda case, v: cells.get((case, v)), {"case1": 1})
+
+
+def test_table_result_and_markdown():
+    r = _synthetic()
+    assert [row["variant"] for row in r["rows"]] == ["a", "b", "c"]
+    assert r["rows"][2]["stats"] is None  # variant c was not run
+    (cmp,) = r["comparisons"]  # only a vs b: c did not run
+    assert (cmp["variant_a"], cmp["variant_b"]) == ("a", "b")
+    assert cmp["only_a_success"] == [1] and cmp["only_b_success"] == [3]
+    assert cmp["success_p_value"] == mcnemar_exact(1, 1) == 1.0
+    # seeds both complete: 0 and 2; totals 204 (a) and 200 (b)
+    assert cmp["path"]["seeds"] == [0, 2]
+    assert cmp["path"]["ratio"] == pytest.approx(200.0 / 204.0 - 1.0)
+
+    md = paper.markdown_table(r, command="python eval/paper_tables.py episodes=4", notes=["a note"])
+    lines = md.splitlines()
+    assert lines[0] == "### Table I: single vs multi"
+    assert "`python eval/paper_tables.py episodes=4`" in lines
+    lo, hi = paper.bootstrap_mean_interval([100.0, 102.0, 104.0])
+    assert (f"| case1 | a | 3/4 (0.30-0.95) | 1/4 (0.05-0.70) | 0/4 (0.00-0.49) "
+            f"| 102.00 ({lo:.2f}-{hi:.2f}), n=3 | 102.01 |") in lines
+    assert "| case1 | c | not run | - | - | - | - |" in lines
+    row = next(ln for ln in lines if ln.startswith("| case1 | a | b |"))
+    assert row.startswith("| case1 | a | b | 3 / 3 | 1 / 1 | 1 | -2.0% (")
+    assert row.endswith(", 2 |")
+    assert lines[-1] == "a note"
+
+
+def test_left_out_columns_and_figure(tmp_path):
+    spec = {"name": "III", "title": "others", "cases": ["case1", "case3"],
+            "columns": [{"variant": "a", "paper": "NeuPAN"}], "left_out": ["RDA Planner"]}
+    r = paper.table_result(spec, lambda case, v: EPS_A, {"case1": 1, "case3": 3})
+    assert r["left_out"] == [{"column": "RDA Planner", "paper": {"case1": 103.22, "case3": None}}]
+    assert "RDA Planner is left out (not implemented here); the paper's values: case1: 103.22." in \
+        paper.markdown_table(r)
+    fig = paper.results_figure([_synthetic(), r], title="synthetic")
+    axes = fig.get_axes()
+    assert len(axes) == 4  # two cases x (success, path)
+    # case1: bars for a and b (c did not run); heights 3/4 and 3/4
+    heights = [p.get_height() for p in axes[0].patches]
+    assert heights == pytest.approx([0.75, 0.75])
+    fig.savefig(tmp_path / "t.png")
+    assert (tmp_path / "t.png").stat().st_size > 1000
+
+
+# ---------------------------------------------------------------------------- the entry point
+
+
+def _run(*args, cwd):
+    return subprocess.run([sys.executable, str(ROOT / "eval" / "paper_tables.py"), *args,
+                           "progress_bar=false", f"hydra.run.dir={cwd}/h"],
+                          capture_output=True, text=True, cwd=cwd, check=False)
+
+
+@pytest.mark.parametrize("args, key", [(["workers=-2"], "workers=-2"), (["tables.I.cases=[case9]"], "case9")])
+def test_bad_values_fail_with_one_line(tmp_path, args, key):
+    res = _run(*args, cwd=tmp_path)
+    assert res.returncode == 2, res.stderr
+    last = [ln for ln in res.stderr.splitlines() if ln.strip()][-1]
+    assert last.startswith("error: ") and key in last and "Traceback" not in res.stderr
+
+
+def test_paper_tables_end_to_end(tmp_path):
+    out = tmp_path / "out"
+    res = _run("episodes=1", "max_steps=5", "~tables.II", "~tables.III", "tables.I.cases=[case1]",
+               f"out_dir={out}", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    report = json.loads((out / "paper_tables.json").read_text())
+    assert [(c["case"], c["variants"]) for c in report["cells"]] == [("case1", ["neupan_ref"]),
+                                                                    ("case1", ["mfneupan"])]
+    assert all(len(c["episodes"]) == 1 and c["episodes"][0]["steps"] == 5 for c in report["cells"])
+    (table,) = report["tables"]
+    assert table["name"] == "I" and len(table["rows"]) == 2 and len(table["comparisons"]) == 1
+    md = (out / "paper_tables.md").read_text()
+    assert "### Table I" in md and report["command"] in md
+    assert report["command"].startswith("python eval/paper_tables.py episodes=1 max_steps=5")
+    assert (out / "paper_tables.png").stat().st_size > 1000
