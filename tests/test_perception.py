@@ -93,7 +93,7 @@ def test_kalman_constant_velocity_smoothed_error():
     errs = []
     for seed in range(10):
         rng = np.random.default_rng(seed)
-        tracks, nid = P._init_tracks(4), jnp.int32(0)
+        tracks, nid = P.init_tracks(4), jnp.int32(0)
         for k in range(40):
             z = np.array([0.0, 1.0]) + k * cfg.dt * v + rng.normal(0, 0.05, 2)
             c, val = _centres([z], 4)
@@ -106,7 +106,7 @@ def test_kalman_constant_velocity_smoothed_error():
 
 def test_association_crossing_keeps_identities():
     cfg = P.PerceptionConfig(max_tracks=4, max_clusters=4, process_noise=0.5, gate=1.0)
-    tracks, nid = P._init_tracks(4), jnp.int32(0)
+    tracks, nid = P.init_tracks(4), jnp.int32(0)
     ids_a, ids_b = [], []
     for k in range(40):
         t = k * cfg.dt
