@@ -1,6 +1,7 @@
 """Test-wide settings: one XLA/BLAS thread (stable timings, no oversubscription) and strict numerics."""
 
 import os
+import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -8,6 +9,13 @@ os.environ.setdefault(
     "XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 )
 os.environ.setdefault("WANDB_MODE", "disabled")
+# One persistent compilation cache for the test run: xdist workers, the entry points the tests
+# start and the notebook kernels compile the same programs, and load them from here instead.
+_CACHE = os.path.join(tempfile.gettempdir(), f"mfneupan_jax_test_xla_{os.getuid()}")
+os.environ.setdefault("MFNEUPAN_JAX_CACHE", _CACHE)
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ["MFNEUPAN_JAX_CACHE"])
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 import jax  # noqa: E402

@@ -301,7 +301,6 @@ def test_scene_config_validates():
                   M.make_env(M.MjxSceneConfig(), ROBOT), None, None)
 
 
-@pytest.mark.slow
 def test_tune_weights_entry_point_writes_results(tmp_path):
     env = dict(os.environ, WANDB_MODE="disabled")
     cmd = [sys.executable, str(ROOT / "train" / "tune_weights.py"), "tune.iterations=2", "tune.pairs=1",
@@ -320,11 +319,21 @@ def test_tune_weights_entry_point_writes_results(tmp_path):
     assert "held-out scenes" in res.stdout
     assert out["settings"]["planner_velocities"] is True  # single frame: true velocities by default
     assert out["settings"]["multiframe_perception"] is False
-    # MfNeuPAN with perception in the loop: velocities estimated from the points; jax.grad
-    # through the loop (perception is behind stop_gradient, its while_loops never see a tangent)
-    mf = subprocess.run(cmd[:-1] + ["planner=mfneupan", "tune.iterations=1", "tune.gradient=pathwise",
-                                    f"hydra.run.dir={tmp_path}/mf"],
-                        cwd=tmp_path, env=env, capture_output=True, text=True)
+    bad = subprocess.run(cmd[:2] + ["tune.names=[rho1]", f"hydra.run.dir={tmp_path}/b"],
+                         cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert bad.returncode != 0 and "unknown weight" in bad.stderr
+
+
+@pytest.mark.slow
+def test_tune_weights_entry_point_mfneupan_pathwise(tmp_path):
+    """MfNeuPAN with perception in the loop: velocities estimated from the points; jax.grad
+    through the loop (perception is behind stop_gradient, its while_loops never see a tangent)."""
+    env = dict(os.environ, WANDB_MODE="disabled")
+    cmd = [sys.executable, str(ROOT / "train" / "tune_weights.py"), "tune.iterations=1", "tune.pairs=1",
+           "tune.batch=2", "tune.eval_batch=2", "scene.steps=8", "scene.num_obstacles=2",
+           "progress_bar=false", "planner=mfneupan", "tune.gradient=pathwise",
+           f"hydra.run.dir={tmp_path}/mf"]
+    mf = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True)
     assert mf.returncode == 0, mf.stderr[-3000:]
     out = json.loads((tmp_path / "mf" / "tune_weights.json").read_text())
     assert out["settings"]["multiframe_perception"] is True
@@ -332,9 +341,6 @@ def test_tune_weights_entry_point_writes_results(tmp_path):
     assert out["held_out_before"]["mean_velocity_rmse"] >= 0
     assert all(np.isfinite(h[f"grad_log_{n}"]) for h in out["history"] for n in ("rho_1", "eta"))
     assert "velocity RMSE" in mf.stdout
-    bad = subprocess.run(cmd[:2] + ["tune.names=[rho1]", f"hydra.run.dir={tmp_path}/b"],
-                         cwd=tmp_path, env=env, capture_output=True, text=True)
-    assert bad.returncode != 0 and "unknown weight" in bad.stderr
 
 
 # ----------------------------------------------------------------------------- MfNeuPAN in the loop
@@ -386,6 +392,7 @@ def _replay_through_the_controller(mfneupan, env, cfg, scenes, rec, batch, steps
     assert diag["counters"]["n_tracks"] == int(np.asarray(scene.active).sum())
 
 
+@pytest.mark.slow
 def test_mfneupan_rollout_tracks_movers_replays_through_the_controller_and_the_oracle_is_exact(mfneupan):
     cfg = M.MjxSceneConfig(num_obstacles=3, steps=30)
     env = M.make_env(cfg, mfneupan.planner.robot)
