@@ -392,13 +392,7 @@ def _nearest(valid, dist2, n_keep: int):
 
 def _route_point(path: path_lib.RefPath, sigma):
     """Position ``(2,)`` on the route at arc length ``sigma`` (clamped to ``[0, L]``)."""
-    sigma = jnp.clip(sigma, 0.0, path.length)
-    last = path.num - 1
-    i0 = jnp.clip(jnp.floor(sigma / path.interval).astype(jnp.int32), 0, last - 1)
-    s0 = i0.astype(sigma.dtype) * path.interval
-    s1 = jnp.where(i0 + 1 >= last, path.length, s0 + path.interval)
-    frac = jnp.clip((sigma - s0) / jnp.maximum(s1 - s0, 1e-9), 0.0, 1.0)
-    return path.points[i0, :2] + frac * (path.points[i0 + 1, :2] - path.points[i0, :2])
+    return path_lib._interp(path, jnp.reshape(sigma, (1,)))[0, :2]
 
 
 # --------------------------------------------------------------------------------------------
