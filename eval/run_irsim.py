@@ -52,7 +52,8 @@ def main(cfg: DictConfig) -> dict:
     cli.setup()
     raw = OmegaConf.to_container(cfg, resolve=True)
     for key, kw in (("episodes", dict(integer=True, minimum=1)), ("seed_start", dict(integer=True, minimum=0)),
-                    ("max_steps", dict(integer=True, minimum=1)), ("arrive_threshold", dict(positive=True))):
+                    ("max_steps", dict(integer=True, minimum=1)), ("arrive_threshold", dict(positive=True)),
+                    ("workers", dict(integer=True, minimum=1))):
         cli.number(raw, key, **kw)
     choices = HydraConfig.get().runtime.choices
     name = raw["controller"] or choices.get("planner")
@@ -89,7 +90,7 @@ def main(cfg: DictConfig) -> dict:
 
     spec = sim.ControllerSpec(name, planner_cfg, raw["robot"], shadows or None)
     controller = spec.build()  # config errors surface here, before any episode
-    workers = cli.number(raw, "workers", integer=True, minimum=1)
+    workers = int(raw["workers"])
 
     desc = f"{world_tag}/{name}"
     bar = tqdm(total=len(seeds), desc=f"{desc} (compiling...)", unit="ep", disable=not raw["progress_bar"])
