@@ -414,6 +414,23 @@ def escape(cfg: "PlannerConfig", dune: DuneParams, pose, action, u_opt, s_opt, m
            world, step_valid, is_arrived) -> Action:
     """Without the guard: the escape candidates of "Stop / escape policy", or with
     ``stop_policy="stop"`` the reference's rule (:func:`stop_rule`)."""
+    if cfg.stop_policy == "stop":
+        danger, candidates = stop_rule(cfg, min_distance)
+    else:
+        danger, candidates = _escape_candidates(cfg, dune, pose, action, min_distance, world,
+                                                step_valid)
+    action, escaped, stop_now = lax.cond(
+        danger & ~is_arrived, candidates, lambda a: (a, jnp.array(False), jnp.array(False)),
+        action
+    )
+    return Action(action, escaped, stop_now, danger, u_opt, s_opt)
+
+
+def _escape_candidates(cfg: "PlannerConfig", dune: DuneParams, pose, action, min_distance, world,
+                       step_valid):
+    """``(danger, policy)`` of the escape: danger when the clearance now or one step ahead is
+    below ``collision_threshold``; the policy keeps the action with ``|v|`` capped to
+    ``escape_speed`` if it loses no clearance, else the best of the fixed candidates."""
     dt = cfg.step_time
     dtype = action.dtype
     thr = cfg.collision_threshold
@@ -439,13 +456,7 @@ def escape(cfg: "PlannerConfig", dune: DuneParams, pose, action, u_opt, s_opt, m
         choice = jnp.where(ok, 0, best)
         return cands[choice], choice > 0, choice == cands.shape[0] - 1
 
-    if cfg.stop_policy == "stop":
-        danger, candidates = stop_rule(cfg, min_distance)
-    action, escaped, stop_now = lax.cond(
-        danger & ~is_arrived, candidates, lambda a: (a, jnp.array(False), jnp.array(False)),
-        action
-    )
-    return Action(action, escaped, stop_now, danger, u_opt, s_opt)
+    return danger, candidates
 
 
 def stop_rule(cfg: "PlannerConfig", min_distance):
