@@ -1,5 +1,5 @@
 # Paired comparison of two runs: `python eval/compare_runs.py a=<baseline.json> b=<variant.json>`
-a: ???              # run_irsim.py or run_suite.py JSON (relative to where you launch)
+a: ???              # run_irsim.py / run_suite.py JSON, or a sweep directory (relative to where you launch)
 b: ???
 planner_a: null     # the planner's cells, where a suite file holds several planners
 planner_b: null

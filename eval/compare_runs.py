@@ -36,12 +36,29 @@ def _abs(path: str) -> pathlib.Path:
 
 
 def load_runs(path: pathlib.Path, planner: str | None) -> dict[str, list]:
-    """``{world: episodes}`` from a run_irsim.py or run_suite.py JSON.
+    """``{world: episodes}`` from a run_irsim.py or run_suite.py JSON, or from a directory: every
+    run_irsim.py JSON below it (the jobs of a hydra sweep over seed blocks), merged by world.
 
     Raises:
-      FileNotFoundError: no such file.
-      ValueError: neither format, a planner missing from a suite file, or a world held twice.
+      FileNotFoundError: no such file, or a directory without results.
+      ValueError: neither format, a planner missing from a suite file, a world held twice, or a
+        seed held twice in a directory.
     """
+    if path.is_dir():
+        files = sorted(f for f in path.rglob("*.json")
+                       if "episodes" in (json.loads(f.read_text()) if f.stat().st_size else {}))
+        if not files:
+            raise FileNotFoundError(f"no run_irsim.py results (JSON with 'episodes') below {path}")
+        merged: dict[str, list] = {}
+        for f in files:
+            for world, eps in load_runs(f, planner).items():
+                merged.setdefault(world, []).extend(eps)
+        for world, eps in merged.items():
+            seeds = [e["seed"] for e in eps]
+            if len(set(seeds)) != len(seeds):
+                raise ValueError(f"{path}: world {world!r} holds some seeds twice (overlapping jobs)")
+            eps.sort(key=lambda e: e["seed"])
+        return merged
     if not path.is_file():
         raise FileNotFoundError(f"no such results file: {path}")
     data = json.loads(path.read_text())

@@ -116,3 +116,32 @@ def test_constraints_pin_every_dependency():
         assert name in pins, f"{name} is not pinned in constraints.txt"
     assert "-c constraints.txt" in (ROOT / ".ci" / "run").read_text()
     assert sim.constraints_mismatch({"jax": pins["jax"], "numpy": "0.0"}) == {"numpy": ["0.0", pins["numpy"]]}
+
+
+def test_joblib_multirun_gives_the_sequential_runs(tmp_path):
+    """configs/hydra/launcher/local.yaml: a 2-job sweep in two joblib processes writes the same
+    episodes and summaries as the same sweep run one job after the other (timings aside)."""
+    pytest.importorskip("hydra_plugins.hydra_joblib_launcher")
+    pytest.importorskip("irsim")
+    args = ["-m", "world=small", "planner=dwa", "episodes=1", "max_steps=15", "seed_start=0,1",
+            "plot=false", "progress_bar=false"]
+    timing = ("step_ms",)
+
+    def sweep(name, *extra):
+        res = subprocess.run([sys.executable, str(ROOT / "eval" / "run_irsim.py"), *args, *extra,
+                              f"hydra.sweep.dir={tmp_path / name}"],
+                             capture_output=True, text=True, cwd=tmp_path)
+        assert res.returncode == 0, res.stderr[-3000:]
+        out = []
+        for job in ("0", "1"):
+            (f,) = (tmp_path / name / job).glob("irsim_*.json")
+            r = json.loads(f.read_text())
+            drop = lambda d: {k: v for k, v in d.items() if not k.startswith(timing)}  # noqa: E731
+            out.append(([drop(e) for e in r["episodes"]], drop(r["summary"])))
+        return out, res
+
+    par, res = sweep("joblib", "hydra/launcher=local", "hydra.launcher.n_jobs=2")
+    assert "Joblib" in res.stdout + res.stderr  # the joblib launcher ran the jobs
+    seq, _ = sweep("basic")
+    assert [e[0]["seed"] for e, _ in par] == [0, 1]
+    assert par == seq

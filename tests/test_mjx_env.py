@@ -210,8 +210,8 @@ def test_fixed_pan_loop_equals_the_early_exit_loop(dune):
     mask = jnp.arange(100) < 20
     pose = jnp.zeros(3)
     outs = []
-    for early in (True, False):
-        cfg = P.PlannerConfig(pan_early_exit=early)
+    for early in (True, False):  # (no polishing: a smaller program, the same loop structure)
+        cfg = P.PlannerConfig(pan_early_exit=early, nrmp_polish_steps=0)
         st = P.init_state(cfg, path, pose)
         for _ in range(3):
             out = jax.jit(P.step, static_argnums=1)(params, cfg, st, pose, pts, mask)

@@ -265,15 +265,14 @@ def test_oracle_controller_feeds_true_velocities_and_registry():
     plain = ie.make_controller("mfneupan", a["planner"], a["robot"])
     assert ctrl.uses_true_velocities and not plain.uses_true_velocities
     route = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
-    for c in (ctrl, plain):
-        c.reset(np.zeros(3), route, "line", 1.0)
+    ctrl.reset(np.zeros(3), route, "line", 1.0)
     rng = np.random.default_rng(0)
     pts = np.concatenate([_blob([4.0, 1.5], rng), _blob([6.0, -1.5], rng)])
     vel = np.tile([0.7, -0.2], (len(pts), 1))
     obs = SimpleNamespace(pose=np.zeros(3), points=pts, velocities=vel, step_index=0, dt=0.1)
-    r_gt, r_est = ctrl.act(obs), plain.act(obs)
+    r_gt = ctrl.act(obs)
     np.testing.assert_allclose(r_gt.extra["point_velocities"], vel, atol=1e-6)
-    assert np.all(r_est.extra["point_velocities"] == 0.0)  # one frame: nothing estimated yet
+    # (perception's first frame estimates no velocity: test_perception's two-obstacle test)
     with pytest.raises(ValueError, match="true_velocities"):
         ctrl.mf.step(np.zeros(3), pts, true_velocities=vel[:-1])
 

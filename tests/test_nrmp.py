@@ -315,7 +315,8 @@ def test_masked_nan_points_do_not_propagate(jsolve):
     for leaf in jax.tree.leaves(sol):
         assert np.all(np.isfinite(np.asarray(leaf, float)))
     np.testing.assert_allclose(np.asarray(sol.u), np.asarray(clean.u), atol=1e-6)
-    g = jax.grad(lambda w: jnp.sum(nrmp.solve(CFG, w, dirty).u))(WEIGHTS._replace(rho_1=jnp.float32(400.0)))
+    g = jax.jit(jax.grad(lambda w: jnp.sum(nrmp.solve(CFG, w, dirty).u)))(
+        WEIGHTS._replace(rho_1=jnp.float32(400.0)))
     assert np.isfinite(float(g.rho_1))
 
 
@@ -382,7 +383,7 @@ def test_gradients_match_finite_differences_float64():
 
         f = jax.jit(loss)
         gw, gs0 = jax.jit(jax.grad(loss, argnums=(0, 1)))(w0, pb.s0)
-        sol = nrmp.solve(CFG, w0, pb)
+        sol = jax.jit(nrmp.solve, static_argnums=0)(CFG, w0, pb)
         assert bool(sol.stats.polished)
         h = 1e-5
         for name in ("rho_1", "eta", "d_max", "bk", "p_u"):

@@ -148,6 +148,8 @@ def test_perceive_tracks_two_passing_obstacles_and_static_wall():
         wall_k = wall + rng.normal(0, 0.01, wall.shape)
         cloud, m = _pad(np.concatenate([a, b, wall_k]))
         state, out = _perceive(cfg, state, cloud, m, pose)
+        if k == 0:  # one frame: new tracks, nothing estimated yet
+            assert np.all(np.asarray(out.velocities) == 0.0)
     out = jax.tree.map(np.asarray, out)
     pts, vel, ids = out.points[out.mask], out.velocities[out.mask], out.point_track_id[out.mask]
     on_a = np.linalg.norm(pts - [5.0, 1.0], axis=1) < 0.6

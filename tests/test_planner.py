@@ -346,7 +346,7 @@ def test_dune_candidates_give_the_full_batch_result(params):
 def test_vmap_over_a_batch_of_states(params):
     path = pl.make_path(CFG, [[0, 0, 0], [10, 0, 0]])
     poses = jnp.stack([jnp.array([0.2 * i, 0.1 * (i - 4), 0.05 * i]) for i in range(8)])
-    states = jax.vmap(lambda p: pl.init_state(CFG, path, p))(poses)
+    states = jax.jit(jax.vmap(lambda p: pl.init_state(CFG, path, p)))(poses)
     pts = jnp.asarray([[5.0, 0.5], [6.0, -1.0], [4.0, 2.0]])
     mask = jnp.ones((3,), bool)
     batched = jax.jit(jax.vmap(lambda s, p: pl.step(params, CFG, s, p, pts, mask)))(states, poses)
@@ -456,9 +456,7 @@ def test_stall_break_leaves_a_static_deadlock(dune):
     the reference is standing still. The stall break takes standing still out of the guard's
     choice after 2 s at the stall cap: the robot backs off and turns, repeatedly, without touching
     anything. (Here that does not get it through the 2.5 m gap: a known limitation, see
-    docs/limitations.md.)"""
-    arrived, pose, clear, actions, breaks = _baffle_run(dune, pl.PlannerConfig(**_GUARD), steps=400)
-    assert not arrived and pose[0] < 6.0 and not breaks.any()
+    docs/limitations.md. The deadlock itself, without the break: the slow test below.)"""
     cfg = pl.PlannerConfig(**_GUARD, stall_break_time=2.0)
     arrived, pose, clear, actions, breaks = _baffle_run(dune, cfg, steps=400)
     assert clear.min() > 0.0
@@ -467,6 +465,13 @@ def test_stall_break_leaves_a_static_deadlock(dune):
     # during a break the robot moves, and never reverses faster than NRMP may
     assert np.all(actions[breaks, 0] != 0.0)
     assert actions[breaks, 0].min() >= -cfg.max_reverse_speed - 1e-6
+
+
+@pytest.mark.slow
+def test_without_the_stall_break_the_guard_parks_at_the_baffle(dune):
+    """The deadlock the stall break exists for: the guard alone parks in front of the baffle."""
+    arrived, pose, clear, actions, breaks = _baffle_run(dune, pl.PlannerConfig(**_GUARD), steps=400)
+    assert not arrived and pose[0] < 6.0 and not breaks.any()
 
 
 def test_stall_break_waits_while_a_mover_is_near(dune):

@@ -148,3 +148,24 @@ def test_comparison_markdown_row():
     lo, hi = wilson_interval(8, 10)
     assert row.startswith(f"| w | 10 | 8/2/0 ({lo:.2f}-{hi:.2f}) | 10/0/0 (")
     assert f"| {mcnemar_exact(0, 2):.3g} | +10.0%" in row and row.endswith("8 seeds |")
+
+
+def test_compare_runs_reads_a_sweep_directory(tmp_path):
+    """A directory (a hydra sweep's jobs, one run_irsim.py JSON each) is one run: the episodes
+    merged by world in seed order; overlapping seed blocks and empty directories are errors."""
+    spec = importlib.util.spec_from_file_location("compare_runs", ROOT / "eval" / "compare_runs.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    sweep = tmp_path / "multirun"
+    for job, seeds in (("1", [2, 3]), ("0", [0, 1])):
+        (sweep / job).mkdir(parents=True)
+        _run_json(sweep / job / "irsim_dyna_obs_neupan.json", [_ep(s, "S", 1.0 + s) for s in seeds])
+    (sweep / "0" / "compare.json").write_text(json.dumps({"worlds": {}}))  # not a run: skipped
+    runs = mod.load_runs(sweep, None)
+    assert list(runs) == ["dyna_obs"] and [e["seed"] for e in runs["dyna_obs"]] == [0, 1, 2, 3]
+    _run_json(sweep / "1" / "again.json", [_ep(1, "C", 2.0)])
+    with pytest.raises(ValueError, match="seeds twice"):
+        mod.load_runs(sweep, None)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match="no run_irsim.py results"):
+        mod.load_runs(tmp_path / "empty", None)

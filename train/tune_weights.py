@@ -134,22 +134,52 @@ def main(cfg: DictConfig) -> dict:
     names = tune.names
 
     def scene_losses(theta, scenes, truncation=0):
+        """Per-scene losses and records of one weight set ``theta (P,)`` on ``scenes``."""
         params = base._replace(weights=with_log_weights(base.weights, names, theta))
         recs = jax.vmap(lambda s: mjx_env.rollout(params, pcfg, env, s, path, velocities,
                                                   truncation=truncation, multiframe=spec))(scenes)
         losses, _ = jax.vmap(lambda r: mjx_env.episode_loss(r, scene_cfg, loss_cfg))(recs)
         return losses, recs
 
+    # One compiled rollout program per run: ``chunk`` rollouts, each with its own weights. The
+    # smoothed estimate runs its 2n + 1 weight sets on the batch's scenes as one chunk; the
+    # held-out scenes go through the same program in chunks (the last one padded).
+    chunk = (2 * tune.pairs + 1) * tune.batch
+
     @jax.jit
-    def estimate(theta, scenes, key):
-        if tune.gradient == "pathwise":
-            loss, grad = jax.value_and_grad(
-                lambda th: jnp.mean(scene_losses(th, scenes, tune.truncation)[0]))(theta)
-            return TuneStep(loss=loss, grad=grad, perturbed_losses=loss[None])
-        batch_loss = lambda thetas: jax.vmap(lambda th: jnp.mean(scene_losses(th, scenes)[0]))(thetas)  # noqa: E731
+    def flat_losses(thetas, scenes):
+        def one(th, s):
+            params = base._replace(weights=with_log_weights(base.weights, names, th))
+            rec = mjx_env.rollout(params, pcfg, env, s, path, velocities, multiframe=spec)
+            return mjx_env.episode_loss(rec, scene_cfg, loss_cfg)[0], rec
+        return jax.vmap(one)(thetas, scenes)
+
+    tile = lambda tree, k: jax.tree.map(lambda a: jnp.concatenate([a] * k, 0), tree)  # noqa: E731
+
+    def smoothed(theta, scenes, key):
+        def batch_loss(thetas):  # (2n+1, P) -> (2n+1,) batch means on the same scenes
+            losses, _ = flat_losses(jnp.repeat(thetas, tune.batch, axis=0), tile(scenes, len(thetas)))
+            return jnp.mean(losses.reshape(len(thetas), tune.batch), axis=1)
         return smoothed_gradient(batch_loss, theta, key, tune.sigma, tune.pairs)
 
-    evaluate = jax.jit(scene_losses)
+    @jax.jit
+    def pathwise(theta, scenes, key):
+        del key
+        loss, grad = jax.value_and_grad(
+            lambda th: jnp.mean(scene_losses(th, scenes, tune.truncation)[0]))(theta)
+        return TuneStep(loss=loss, grad=grad, perturbed_losses=loss[None])
+
+    estimate = pathwise if tune.gradient == "pathwise" else smoothed
+
+    def evaluate(theta, scenes):
+        n = jax.tree.leaves(scenes)[0].shape[0]
+        parts = []
+        for i in range(0, n, chunk):
+            idx = np.minimum(np.arange(i, i + chunk), n - 1)  # pad with the last scene
+            parts.append(flat_losses(jnp.broadcast_to(theta, (chunk,) + theta.shape),
+                                     jax.tree.map(lambda a: a[idx], scenes)))  # noqa: B023
+        return jax.tree.map(lambda *a: jnp.concatenate(a, 0)[:n], *parts)
+
     key = jax.random.PRNGKey(tune.seed)
     eval_scenes = mjx_env.random_scenes(jax.random.fold_in(key, 1_000_000), scene_cfg,
                                         tune.eval_batch, robot)
