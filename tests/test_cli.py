@@ -145,3 +145,13 @@ def test_joblib_multirun_gives_the_sequential_runs(tmp_path):
     seq, _ = sweep("basic")
     assert [e[0]["seed"] for e, _ in par] == [0, 1]
     assert par == seq
+
+
+def test_slurm_launcher_config_composes():
+    """configs/hydra/launcher/slurm.yaml extends hydra-submitit-launcher's Slurm config: one core
+    and one array task per job."""
+    pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
+    res = subprocess.run([sys.executable, str(ROOT / "eval" / "run_irsim.py"), "hydra/launcher=slurm",
+                          "--cfg", "hydra", "-p", "hydra.launcher"], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "SlurmLauncher" in res.stdout and "cpus_per_task: 1" in res.stdout
