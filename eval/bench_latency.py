@@ -14,7 +14,9 @@ an explicit environment setting wins):
                      planner (``nrmp_solve_ms_stats``, ``nrmp_iterations``); ``nrmp_solve_cold_ms``
                      the same problem from a cold start
   compile_s          jit lowering + compilation of the planner step
-  throughput         vmapped steps per second at each batch size
+  throughput         vmapped steps per second at each batch size, from the batch's states after
+                     ``warm_steps`` closed-loop steps (warm-started solves; ``cold_steps_per_s``:
+                     from fresh states), with the NRMP iterations the batch ran
   mjx_rollout        batched MJX closed-loop rollouts (lidar + planner step + ``mjx.step``, the
                      tuner's inner loop) at each of ``mjx_batches``, for each of ``mjx_planners``
                      (``neupan``; ``mfneupan``: perception in the loop): scene-steps per second
@@ -189,7 +191,8 @@ def nrmp_problem(planner: planner_lib.Planner, pose, pts):
     return problem, warm
 
 
-def bench_throughput(planner: planner_lib.Planner, num_points: int, batches, repeats: int) -> list:
+def bench_throughput(planner: planner_lib.Planner, num_points: int, batches, repeats: int,
+                     warm_steps: int = 5) -> list:
     cfg = planner.cfg
     waypoints, pts = scene(num_points)
     planner.set_path(waypoints, "line", pose=np.zeros(3))
@@ -206,11 +209,23 @@ def bench_throughput(planner: planner_lib.Planner, num_points: int, batches, rep
         poses = np.zeros((b, 3), np.float32)
         poses[:, 1] = rng.uniform(-0.5, 0.5, b)
         poses[:, 2] = rng.uniform(-0.3, 0.3, b)
-        states = jax.vmap(lambda p: planner_lib.init_state(cfg, planner.path, p))(jnp.asarray(poses))
-        fn = lambda: batched(planner.params, cfg, states, jnp.asarray(poses), P, M).action  # noqa: E731
-        t = _time(fn, max(3, repeats), 2)
+        poses = jnp.asarray(poses)
+        states = jax.vmap(lambda p: planner_lib.init_state(cfg, planner.path, p))(poses)
+        cold = lambda: batched(planner.params, cfg, states, poses, P, M).action  # noqa: E731
+        t_cold = _time(cold, max(3, repeats), 2)
+        # Warm: the states after a few closed-loop steps (warm-started solves, as in a rollout).
+        for _ in range(warm_steps):
+            out = batched(planner.params, cfg, states, poses, P, M)
+            states, (v, w) = out.state, (out.action[:, 0], out.action[:, 1])
+            poses = poses + cfg.step_time * jnp.stack(
+                [v * jnp.cos(poses[:, 2]), v * jnp.sin(poses[:, 2]), w], -1)
+        warm = lambda: batched(planner.params, cfg, states, poses, P, M)  # noqa: E731
+        t = _time(lambda: warm().action, max(3, repeats), 2)
+        its = np.asarray(warm().stats.nrmp.iterations)
         rows.append({"batch": int(b), "steps_per_s": float(b / (t["median"] * 1e-3)),
-                     "batch_ms_median": t["median"]})
+                     "batch_ms_median": t["median"], "warm_steps": int(warm_steps),
+                     "nrmp_iterations_mean": float(its.mean()), "nrmp_iterations_max": int(its.max()),
+                     "cold_steps_per_s": float(b / (t_cold["median"] * 1e-3))})
     return rows
 
 

@@ -116,6 +116,12 @@ class NRMPConfig:
       polish_fixed_point: accept a polished point only if its active set is a fixed point of
         the active-set update (else the tolerance alone could accept a wrong row in a weakly
         curved direction).
+      stage_loop: how the stages run with ``early_exit``: ``"scan"`` (default) a fixed-length
+        ``lax.scan`` whose stages after the exit are skipped by a ``lax.cond`` -- unbatched a
+        real branch, but under ``vmap`` a select, so every element pays all ``stages``; it is
+        reverse-differentiable. ``"while"``: a ``lax.while_loop`` that stops at the exit --
+        under ``vmap`` once every element of the batch has exited (a warm-started batch after
+        one stage); the same iterates, forward mode only (``jax.grad`` raises).
     """
 
     horizon: int = 10
@@ -138,6 +144,7 @@ class NRMPConfig:
     polish_tol: float = 1e-4
     early_exit: bool = True
     polish_fixed_point: bool = True
+    stage_loop: str = "scan"
 
     def __post_init__(self):
         if self.horizon < 1 or self.max_points < 0:
@@ -150,6 +157,8 @@ class NRMPConfig:
             raise ValueError(f"alpha must lie in (0, 2), got {self.alpha}")
         if any(lo > hi for lo, hi in zip(self.u_min, self.u_max)):
             raise ValueError("u_min must not exceed u_max")
+        if self.stage_loop not in ("scan", "while"):
+            raise ValueError(f"stage_loop must be 'scan' or 'while', got {self.stage_loop!r}")
 
 
 class NRMPWeights(NamedTuple):
@@ -632,7 +641,16 @@ def solve(
         return run(carry), None
 
     carry = (x, z, y, warm.rho_scale.astype(dtype), jnp.zeros((), bool), jnp.zeros((), jnp.int32))
-    (x, z, y, rho_scale, polished, used), _ = lax.scan(stage, carry, jnp.arange(cfg.stages))
+    if cfg.stage_loop == "while" and cfg.polish_steps > 0 and cfg.early_exit:
+        # The same stages, stopped at the exit (under vmap: once the whole batch has exited).
+        def w_body(c):
+            k, carry = c
+            return k + 1, stage(carry, k)[0]
+
+        _, (x, z, y, rho_scale, polished, used) = lax.while_loop(
+            lambda c: (c[0] < cfg.stages) & ~c[1][4], w_body, (jnp.zeros((), jnp.int32), carry))
+    else:
+        (x, z, y, rho_scale, polished, used), _ = lax.scan(stage, carry, jnp.arange(cfg.stages))
     if cfg.polish_steps > 0 and not cfg.early_exit:
         x, z, y, polished = polish(x, z, y, rho_scale)
 

@@ -431,3 +431,22 @@ def test_polish_succeeds_on_degenerate_accel_instances():
         assert bool(sol.stats.polished[i]), i
         assert abs(float(sol.stats.objective[i]) - val) <= 1e-3 * max(abs(val), 1.0)
         assert np.max(np.abs(np.asarray(sol.u[i]) - u)) <= 1e-2
+
+
+def test_while_stage_loop_equals_the_scan(reference_set):
+    """``stage_loop="while"`` runs the same stages as the scan and stops at the exit: the same
+    solutions unbatched and under vmap (where the batch stops once every element has exited),
+    and it refuses reverse mode (the scan is the differentiable mode)."""
+    _, pbs, _ = reference_set
+    wcfg = dataclasses.replace(CFG, stage_loop="while")
+    batch = stack(pbs[:8])
+    vs = lambda cfg: jax.jit(jax.vmap(lambda p: nrmp.solve(cfg, WEIGHTS, p)))(batch)  # noqa: E731
+    scan, loop = vs(CFG), vs(wcfg)
+    np.testing.assert_array_equal(np.asarray(loop.stats.iterations), np.asarray(scan.stats.iterations))
+    np.testing.assert_allclose(np.asarray(loop.u), np.asarray(scan.u), atol=1e-5)
+    one = jax.jit(nrmp.solve, static_argnums=0)(wcfg, WEIGHTS, to_jax(pbs[0]))
+    np.testing.assert_allclose(np.asarray(one.u), np.asarray(scan.u[0]), atol=5e-4)
+    with pytest.raises(ValueError, match="stage_loop"):
+        dataclasses.replace(CFG, stage_loop="fori")
+    with pytest.raises(ValueError, match="[Rr]everse-mode"):
+        jax.grad(lambda w: jnp.sum(nrmp.solve(wcfg, w, to_jax(pbs[0])).u))(WEIGHTS)
