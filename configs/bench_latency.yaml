@@ -12,6 +12,7 @@ repeats: 300         # timed calls per measurement (after warm-up)
 warmup: 20           # untimed calls before each measurement
 batches: [1, 64, 512]  # vmapped throughput batch sizes
 batch_repeats: 10    # timed calls per throughput batch size
+qpax_batches: [1, 64, 256]  # qpax vs nrmp.solve on the NRMP QP ([] skips it; needs pip install qpax)
 mjx_batches: [1, 16]  # batched MJX closed-loop rollouts (mfneupan_jax.sim.mjx_env); [] skips them
 mjx_steps: 50         # control steps per rollout
 mjx_repeats: 3        # timed rollouts per batch size

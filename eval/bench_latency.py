@@ -20,6 +20,8 @@ an explicit environment setting wins):
   mjx_rollout        batched MJX closed-loop rollouts (lidar + planner step + ``mjx.step``, the
                      tuner's inner loop) at each of ``mjx_batches``, for each of ``mjx_planners``
                      (``neupan``; ``mfneupan``: perception in the loop): scene-steps per second
+  qpax               qpax's interior-point solve of the same NRMP QP beside nrmp.solve, ms per
+                     element at each of ``qpax_batches`` (skipped without qpax installed)
   dune_train         training time and validation accuracy of DUNE with configs/train/dune.yaml
   perception_ms / perception_3d_ms   per-frame perception + prediction (100-beam scan / 3-D cloud)
   settings           the run's sizes and configs, XLA/BLAS flags, and the host: ``cpu`` (model and
@@ -267,6 +269,42 @@ def bench_mjx(planner: planner_lib.Planner, batches, steps: int, repeats: int,
     return rows
 
 
+def bench_qpax(planner: planner_lib.Planner, num_points: int, batches, repeats: int) -> list:
+    """``qpax`` (a batched, differentiable interior-point QP solver) beside ``nrmp.solve`` on the
+    planner's NRMP problem (:func:`nrmp_problem`), in NRMP's standard form
+    (:func:`mfneupan_jax.nrmp.standard_form`), at each batch size: ms per element and the largest
+    control difference. ``[]`` without qpax installed (``pip install qpax``)."""
+    try:
+        import qpax  # noqa: PLC0415
+    except ImportError:
+        log.warning("qpax not installed: the qpax benchmark is skipped (pip install qpax)")
+        return []
+    cfg = planner.cfg
+    ncfg, w, T = cfg.nrmp_config, planner.params.weights, cfg.receding
+    waypoints, pts = scene(num_points)
+    planner.set_path(waypoints, "line", pose=np.zeros(3))
+    problem, warm = nrmp_problem(planner, np.zeros(3), pts)
+
+    def q_solve(p):
+        sq = nrmp_lib.standard_form(ncfg, w, p)
+        x, *_ = qpax.solve_qp(sq.Q, sq.q, jnp.zeros((0, sq.Q.shape[0]), sq.Q.dtype),
+                              jnp.zeros((0,), sq.Q.dtype), sq.G, sq.h)
+        return x[: 2 * T].reshape(T, 2)
+
+    n_solve = lambda p, wm: nrmp_lib.solve(ncfg, w, p, wm).u  # noqa: E731
+    rows = []
+    for b in tqdm(batches, desc="qpax vs nrmp", leave=False):
+        bc = lambda x: jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + a.shape), x)  # noqa: B023, E731
+        pb, wb = bc(problem), bc(warm)
+        fq, fn = jax.jit(jax.vmap(q_solve)), jax.jit(jax.vmap(n_solve))
+        tq = _time(lambda: fq(pb), max(3, repeats), 1)  # noqa: B023
+        tn = _time(lambda: fn(pb, wb), max(3, repeats), 1)  # noqa: B023
+        diff = float(jnp.max(jnp.abs(fq(pb) - fn(pb, wb))))
+        rows.append({"batch": int(b), "qpax_ms_per_element": tq["median"] / b,
+                     "nrmp_ms_per_element": tn["median"] / b, "max_control_difference": diff})
+    return rows
+
+
 def bench_dune_train(raw: dict) -> dict:
     net_cfg = from_dict(DuneConfig, raw["train"]["net"])
     fit_cfg = from_dict(DuneTrainConfig, raw["train"]["fit"])
@@ -307,6 +345,9 @@ def _table(res: dict) -> str:
     lines.append(f"{'jit compile (s)':36s} {res['compile_s']:10.2f}")
     for t in res["throughput"]:
         lines.append(f"{'throughput batch ' + str(t['batch']):36s} {t['steps_per_s']:10.0f} steps/s")
+    for t in res.get("qpax") or []:
+        lines.append(f"{'qpax / nrmp batch ' + str(t['batch']):36s} {t['qpax_ms_per_element']:10.3f} "
+                     f"{t['nrmp_ms_per_element']:10.3f} ms per solve")
     for t in res.get("mjx_rollout") or []:
         lines.append(f"{'MJX ' + t['planner'] + ' batch ' + str(t['batch']):36s} "
                      f"{t['scene_steps_per_s']:10.0f} scene-steps/s")
@@ -334,6 +375,7 @@ def main(cfg: DictConfig) -> dict:
     res["throughput"] = bench_throughput(planner, raw["num_points"], raw["batches"], raw["batch_repeats"])
     res["mjx_rollout"] = bench_mjx(planner, raw["mjx_batches"], raw["mjx_steps"], raw["mjx_repeats"],
                                    tuple(raw["mjx_planners"]))
+    res["qpax"] = bench_qpax(planner, raw["num_points"], raw["qpax_batches"], raw["batch_repeats"])
     res["dune_train"] = bench_dune_train(raw) if raw["train_dune"] else None
     res["settings"] = {
         "num_points": raw["num_points"], "repeats": raw["repeats"], "warmup": raw["warmup"],

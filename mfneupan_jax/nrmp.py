@@ -86,6 +86,8 @@ __all__ = [
     "solve",
     "objective",
     "condense",
+    "StandardQP",
+    "standard_form",
 ]
 
 
@@ -678,6 +680,44 @@ def solve(
         polished=polished,
     )
     return NRMPSolution(s=s, u=u, d=d, warm=NRMPWarm(x_u, z_u, y_u, rho_scale), stats=stats)
+
+
+class StandardQP(NamedTuple):
+    """NRMP as a standard-form QP ``min 1/2 v^T Q v + q^T v  s.t.  G v <= h`` (no equalities)."""
+
+    Q: jax.Array  # (n + m_h, n + m_h)
+    q: jax.Array  # (n + m_h,)
+    G: jax.Array  # (2 m_box + 2 m_h, n + m_h)
+    h: jax.Array  # (2 m_box + 2 m_h,)
+
+
+def standard_form(cfg: NRMPConfig, weights: NRMPWeights, problem: NRMPProblem) -> StandardQP:
+    """The QP :func:`solve` solves, for an external QP solver (e.g. ``qpax``, a benchmark).
+
+    The variables are ``v = [u (2T), d (T), t (T K)]``: each squared-hinge penalty
+    ``c_j / 2 min(a_j x + b_j, 0)^2`` becomes ``c_j / 2 t_j^2`` with a slack ``t_j >= 0``,
+    ``t_j >= -(a_j x + b_j)``; the box rows ``lo <= A x <= hi`` become two inequalities each.
+    ``v[:2T]`` reshaped to ``(T, 2)`` is NRMP's ``u`` and ``v[2T:3T]`` its ``d`` (the objective
+    differs from :func:`objective` by a constant).
+    """
+    qp = _build_qp(cfg, weights, problem)
+    n_box, n_h = _num_rows(cfg)
+    n = qp.P.shape[0]
+    dtype = qp.P.dtype
+    A_b, A_h = qp.A[:n_box], qp.A[n_box:]
+    Q = jnp.zeros((n + n_h, n + n_h), dtype).at[:n, :n].set(qp.P)
+    Q = Q.at[n:, n:].set(jnp.diag(qp.c[n_box:]))
+    q = jnp.concatenate([qp.q, jnp.zeros((n_h,), dtype)])
+    Z = jnp.zeros((n_box, n_h), dtype)
+    I = jnp.eye(n_h, dtype=dtype)
+    G = jnp.concatenate([
+        jnp.concatenate([A_b, Z], 1),
+        jnp.concatenate([-A_b, Z], 1),
+        jnp.concatenate([-A_h, -I], 1),
+        jnp.concatenate([jnp.zeros((n_h, n), dtype), -I], 1),
+    ], 0)
+    h = jnp.concatenate([qp.hi[:n_box], -qp.lo[:n_box], qp.b[n_box:], jnp.zeros((n_h,), dtype)])
+    return StandardQP(Q, q, G, h)
 
 
 def objective(cfg: NRMPConfig, weights: NRMPWeights, problem: NRMPProblem, s, u, d):

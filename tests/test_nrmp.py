@@ -450,3 +450,20 @@ def test_while_stage_loop_equals_the_scan(reference_set):
         dataclasses.replace(CFG, stage_loop="fori")
     with pytest.raises(ValueError, match="[Rr]everse-mode"):
         jax.grad(lambda w: jnp.sum(nrmp.solve(wcfg, w, to_jax(pbs[0])).u))(WEIGHTS)
+
+
+def test_standard_form_is_the_same_qp():
+    """``nrmp.standard_form`` (the QP handed to external solvers such as qpax) solved as a plain
+    QP by CLARABEL gives the independent cvxpy model's solution."""
+    rng = np.random.default_rng(17)
+    pb = make_instance(rng, CFG, "obstacles")
+    sq = jax.tree.map(lambda a: np.asarray(a, float), nrmp.standard_form(CFG, WEIGHTS, to_jax(pb)))
+    v = cp.Variable(sq.q.shape[0])
+    Q = 0.5 * (sq.Q + sq.Q.T) + 1e-9 * np.eye(len(sq.q))
+    qp = cp.Problem(cp.Minimize(0.5 * cp.quad_form(v, cp.psd_wrap(Q)) + sq.q @ v), [sq.G @ v <= sq.h])
+    qp.solve(solver="CLARABEL")
+    assert qp.status == "optimal"
+    _, _, u, d = cvxpy_solve(CFG, WEIGHTS, pb)
+    T = CFG.horizon
+    np.testing.assert_allclose(v.value[: 2 * T].reshape(T, 2), u, atol=2e-3)
+    np.testing.assert_allclose(v.value[2 * T : 3 * T], d, atol=2e-3)
