@@ -449,7 +449,7 @@ def test_while_stage_loop_equals_the_scan(reference_set):
     with pytest.raises(ValueError, match="stage_loop"):
         dataclasses.replace(CFG, stage_loop="fori")
     with pytest.raises(ValueError, match="[Rr]everse-mode"):
-        jax.grad(lambda w: jnp.sum(nrmp.solve(wcfg, w, to_jax(pbs[0])).u))(WEIGHTS)
+        jax.jit(jax.grad(lambda w: jnp.sum(nrmp.solve(wcfg, w, to_jax(pbs[0])).u)))(WEIGHTS)
 
 
 def test_standard_form_is_the_same_qp():
