@@ -45,14 +45,14 @@ def load_runs(path: pathlib.Path, planner: str | None) -> dict[str, list]:
         seed held twice in a directory.
     """
     if path.is_dir():
-        files = sorted(f for f in path.rglob("*.json")
-                       if "episodes" in (json.loads(f.read_text()) if f.stat().st_size else {}))
-        if not files:
-            raise FileNotFoundError(f"no run_irsim.py results (JSON with 'episodes') below {path}")
         merged: dict[str, list] = {}
-        for f in files:
-            for world, eps in load_runs(f, planner).items():
-                merged.setdefault(world, []).extend(eps)
+        for f in sorted(path.rglob("*.json")):
+            data = json.loads(f.read_text()) if f.stat().st_size else {}
+            if "episodes" in data:  # a run_irsim.py job; other JSON (e.g. a comparison) is skipped
+                for world, eps in _runs(data, f, planner).items():
+                    merged.setdefault(world, []).extend(eps)
+        if not merged:
+            raise FileNotFoundError(f"no run_irsim.py results (JSON with 'episodes') below {path}")
         for world, eps in merged.items():
             seeds = [e["seed"] for e in eps]
             if len(set(seeds)) != len(seeds):
@@ -61,7 +61,11 @@ def load_runs(path: pathlib.Path, planner: str | None) -> dict[str, list]:
         return merged
     if not path.is_file():
         raise FileNotFoundError(f"no such results file: {path}")
-    data = json.loads(path.read_text())
+    return _runs(json.loads(path.read_text()), path, planner)
+
+
+def _runs(data: dict, path: pathlib.Path, planner: str | None) -> dict[str, list]:
+    """``{world: episodes}`` of one results file's parsed JSON (see :func:`load_runs`)."""
     if "cells" in data and data["cells"] and "seed" in data["cells"][0]:
         # the reference's per-seed outcomes (../shared/anchors/neupan_irsim_seeds.json): one cell
         # per (world, seed) episode

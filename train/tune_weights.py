@@ -133,26 +133,18 @@ def main(cfg: DictConfig) -> dict:
     base = planner.params
     names = tune.names
 
-    def scene_losses(theta, scenes, truncation=0):
-        """Per-scene losses and records of one weight set ``theta (P,)`` on ``scenes``."""
+    def episode(theta, scene, truncation=0):
+        """Loss and record of one rollout with weights ``theta (P,)``."""
         params = base._replace(weights=with_log_weights(base.weights, names, theta))
-        recs = jax.vmap(lambda s: mjx_env.rollout(params, pcfg, env, s, path, velocities,
-                                                  truncation=truncation, multiframe=spec))(scenes)
-        losses, _ = jax.vmap(lambda r: mjx_env.episode_loss(r, scene_cfg, loss_cfg))(recs)
-        return losses, recs
+        rec = mjx_env.rollout(params, pcfg, env, scene, path, velocities, truncation=truncation,
+                              multiframe=spec)
+        return mjx_env.episode_loss(rec, scene_cfg, loss_cfg)[0], rec
 
     # One compiled rollout program per run: ``chunk`` rollouts, each with its own weights. The
     # smoothed estimate runs its 2n + 1 weight sets on the batch's scenes as one chunk; the
     # held-out scenes go through the same program in chunks (the last one padded).
     chunk = (2 * tune.pairs + 1) * tune.batch
-
-    @jax.jit
-    def flat_losses(thetas, scenes):
-        def one(th, s):
-            params = base._replace(weights=with_log_weights(base.weights, names, th))
-            rec = mjx_env.rollout(params, pcfg, env, s, path, velocities, multiframe=spec)
-            return mjx_env.episode_loss(rec, scene_cfg, loss_cfg)[0], rec
-        return jax.vmap(one)(thetas, scenes)
+    flat_losses = jax.jit(jax.vmap(episode))
 
     tile = lambda tree, k: jax.tree.map(lambda a: jnp.concatenate([a] * k, 0), tree)  # noqa: E731
 
@@ -166,7 +158,7 @@ def main(cfg: DictConfig) -> dict:
     def pathwise(theta, scenes, key):
         del key
         loss, grad = jax.value_and_grad(
-            lambda th: jnp.mean(scene_losses(th, scenes, tune.truncation)[0]))(theta)
+            lambda th: jnp.mean(jax.vmap(lambda sc: episode(th, sc, tune.truncation)[0])(scenes)))(theta)
         return TuneStep(loss=loss, grad=grad, perturbed_losses=loss[None])
 
     estimate = pathwise if tune.gradient == "pathwise" else smoothed
