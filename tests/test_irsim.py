@@ -433,8 +433,8 @@ def test_workers_give_the_sequential_episodes():
     from omegaconf import OmegaConf
 
     with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base=None):
-        base = compose(config_name="run_irsim", overrides=["world=random_dynamic", "planner=neupan"])
-    spec = ie.ControllerSpec("neupan", OmegaConf.to_container(base.planner, resolve=True),
+        base = compose(config_name="run_irsim", overrides=["world=random_dynamic", "planner=dwa"])
+    spec = ie.ControllerSpec("dwa", OmegaConf.to_container(base.planner, resolve=True),
                              OmegaConf.to_container(base.robot, resolve=True))
     world = ie.resolve_world("random_dynamic", WORLDS)
     settings = ie.EpisodeSettings(max_steps=25)

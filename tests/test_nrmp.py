@@ -6,6 +6,7 @@ condensed matrices.
 """
 
 import dataclasses
+import functools
 
 import cvxpy as cp
 import jax
@@ -202,6 +203,15 @@ def jsolve():
     return jax.jit(nrmp.solve, static_argnums=0)
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def vsolve(cfg, w, batch, warm=None):
+    """The batched solve, jitted once for the module: the tests that solve the 30 instances of
+    ``reference_set`` under one config share its compiled program."""
+    if warm is None:
+        return jax.vmap(lambda p: nrmp.solve(cfg, w, p))(batch)
+    return jax.vmap(lambda p, wm: nrmp.solve(cfg, w, p, wm))(batch, warm)
+
+
 # ----------------------------------------------------------------------------------------------
 # Tests
 # ----------------------------------------------------------------------------------------------
@@ -240,7 +250,7 @@ def test_heading_term_binds(heading_set):
 @pytest.mark.parametrize("which", ["plain", "heading"])
 def test_matches_cvxpy_at_default_iterations(reference_set, heading_set, which):
     fams, pbs, refs = reference_set if which == "plain" else heading_set
-    sol = jax.jit(jax.vmap(lambda p: nrmp.solve(CFG, WEIGHTS, p)))(stack(pbs))
+    sol = vsolve(CFG, WEIGHTS, stack(pbs))
     obj_err, u_err, viol = [], [], []
     for i, (val, s, u, d) in enumerate(refs):
         obj_err.append(abs(float(sol.stats.objective[i]) - val) / max(abs(val), 1.0))
@@ -269,11 +279,10 @@ def test_per_coordinate_q_s_and_batched_weights():
         assert float(sol.stats.constraint_violation[i]) <= 1e-3
 
 
-def test_vmap_equals_single_solves(jsolve):
-    rng = np.random.default_rng(3)
-    pbs = [make_instance(rng, CFG, f) for f in FAMILIES]
-    batched = jax.jit(jax.vmap(lambda p: nrmp.solve(CFG, WEIGHTS, p)))(stack(pbs))
-    for i, pb in enumerate(pbs):
+def test_vmap_equals_single_solves(jsolve, reference_set):
+    _, pbs, _ = reference_set
+    batched = vsolve(CFG, WEIGHTS, stack(pbs))
+    for i, pb in enumerate(pbs[:10]):
         single = jsolve(CFG, WEIGHTS, to_jax(pb))
         # Same stages run and the same polished optimum; batched matmuls round differently, which
         # the weakly curved last turn rate (curvature ~ (q_s dt)^2) amplifies to ~1e-4.
@@ -299,25 +308,25 @@ def test_no_recompile_when_point_count_changes():
     assert f._cache_size() == 1
 
 
+def _nan_padded(pb):
+    """NaN in every masked slot (what a caller may leave in the padding)."""
+    keep = pb.mask
+    return pb._replace(points=jnp.where(keep[..., None], pb.points, jnp.nan),
+                       lam=jnp.where(keep[..., None], pb.lam, jnp.nan),
+                       mu_h=jnp.where(keep, pb.mu_h, jnp.nan),
+                       weights=jnp.where(keep, pb.weights, jnp.nan))
+
+
 def test_masked_nan_points_do_not_propagate(jsolve):
     rng = np.random.default_rng(11)
     pb = to_jax(make_instance(rng, CFG, "obstacles"))
-    keep = pb.mask
-    nan = jnp.nan
-    dirty = pb._replace(
-        points=jnp.where(keep[..., None], pb.points, nan),
-        lam=jnp.where(keep[..., None], pb.lam, nan),
-        mu_h=jnp.where(keep, pb.mu_h, nan),
-        weights=jnp.where(keep, pb.weights, nan),
-    )
+    dirty = _nan_padded(pb)
     clean = jsolve(CFG, WEIGHTS, pb)
     sol = jsolve(CFG, WEIGHTS, dirty)
     for leaf in jax.tree.leaves(sol):
         assert np.all(np.isfinite(np.asarray(leaf, float)))
     np.testing.assert_allclose(np.asarray(sol.u), np.asarray(clean.u), atol=1e-6)
-    g = jax.jit(jax.grad(lambda w: jnp.sum(nrmp.solve(CFG, w, dirty).u)))(
-        WEIGHTS._replace(rho_1=jnp.float32(400.0)))
-    assert np.isfinite(float(g.rho_1))
+    # (gradients through NaN-padded slots: the finite-difference test below pads with NaN)
 
 
 def test_no_obstacles_pure_tracking(jsolve):
@@ -352,9 +361,8 @@ def test_early_exit_matches_the_full_budget(reference_set):
     first stage."""
     fams, pbs, refs = reference_set
     batch = stack(pbs)
-    solve = lambda cfg: jax.jit(jax.vmap(lambda p: nrmp.solve(cfg, WEIGHTS, p)))(batch)  # noqa: E731
-    early = solve(CFG)
-    full = solve(dataclasses.replace(CFG, early_exit=False))
+    early = vsolve(CFG, WEIGHTS, batch)
+    full = vsolve(dataclasses.replace(CFG, early_exit=False), WEIGHTS, batch)
     assert np.all(np.asarray(full.stats.iterations) == CFG.iterations)
     its = np.asarray(early.stats.iterations)
     assert np.all(its % (CFG.iterations // CFG.stages) == 0) and np.all(its <= CFG.iterations)
@@ -362,7 +370,7 @@ def test_early_exit_matches_the_full_budget(reference_set):
     np.testing.assert_allclose(np.asarray(early.stats.objective), np.asarray(full.stats.objective),
                                rtol=1e-4, atol=1e-4)
     assert np.max(np.abs(np.asarray(early.u) - np.asarray(full.u))) <= 1e-2
-    rewarm = jax.jit(jax.vmap(lambda p, w: nrmp.solve(CFG, WEIGHTS, p, w)))(batch, early.warm)
+    rewarm = vsolve(CFG, WEIGHTS, batch, early.warm)
     assert np.all(np.asarray(rewarm.stats.polished))
     assert np.all(np.asarray(rewarm.stats.iterations) == CFG.iterations // CFG.stages)
     assert np.max(np.abs(np.asarray(rewarm.u) - np.asarray(early.u))) <= 1e-3
@@ -372,6 +380,8 @@ def test_gradients_match_finite_differences_float64():
     with jax.enable_x64(True):
         rng = np.random.default_rng(31)
         pb = to_jax(make_instance(rng, CFG, "obstacles"), jnp.float64)
+        assert not bool(pb.mask.all())
+        pb = _nan_padded(pb)  # NaN padding must not reach the solution or its gradient
         probe_u = jnp.asarray(rng.normal(size=(CFG.horizon, 2)))
         probe_d = jnp.asarray(rng.normal(size=(CFG.horizon,)))
         w0 = nrmp.NRMPWeights(*(jnp.asarray(v, jnp.float64) for v in WEIGHTS))
@@ -379,12 +389,12 @@ def test_gradients_match_finite_differences_float64():
 
         def loss(w, s0):
             sol = nrmp.solve(CFG, w, pb._replace(s0=s0))
-            return jnp.sum(probe_u * sol.u) + jnp.sum(probe_d * sol.d)
+            return jnp.sum(probe_u * sol.u) + jnp.sum(probe_d * sol.d), sol.stats.polished
 
-        f = jax.jit(loss)
-        gw, gs0 = jax.jit(jax.grad(loss, argnums=(0, 1)))(w0, pb.s0)
-        sol = jax.jit(nrmp.solve, static_argnums=0)(CFG, w0, pb)
-        assert bool(sol.stats.polished)
+        loss_jit = jax.jit(loss)
+        f = lambda w, s0: loss_jit(w, s0)[0]  # noqa: E731
+        (gw, gs0), _ = jax.jit(jax.grad(loss, argnums=(0, 1), has_aux=True))(w0, pb.s0)
+        assert bool(loss_jit(w0, pb.s0)[1])  # at the polished (active-set) solution
         h = 1e-5
         for name in ("rho_1", "eta", "d_max", "bk", "p_u"):
             v = getattr(w0, name)
@@ -439,9 +449,8 @@ def test_while_stage_loop_equals_the_scan(reference_set):
     and it refuses reverse mode (the scan is the differentiable mode)."""
     _, pbs, _ = reference_set
     wcfg = dataclasses.replace(CFG, stage_loop="while")
-    batch = stack(pbs[:8])
-    vs = lambda cfg: jax.jit(jax.vmap(lambda p: nrmp.solve(cfg, WEIGHTS, p)))(batch)  # noqa: E731
-    scan, loop = vs(CFG), vs(wcfg)
+    batch = stack(pbs)
+    scan, loop = vsolve(CFG, WEIGHTS, batch), vsolve(wcfg, WEIGHTS, batch)
     np.testing.assert_array_equal(np.asarray(loop.stats.iterations), np.asarray(scan.stats.iterations))
     np.testing.assert_allclose(np.asarray(loop.u), np.asarray(scan.u), atol=1e-5)
     one = jax.jit(nrmp.solve, static_argnums=0)(wcfg, WEIGHTS, to_jax(pbs[0]))
@@ -457,7 +466,8 @@ def test_standard_form_is_the_same_qp():
     QP by CLARABEL gives the independent cvxpy model's solution."""
     rng = np.random.default_rng(17)
     pb = make_instance(rng, CFG, "obstacles")
-    sq = jax.tree.map(lambda a: np.asarray(a, float), nrmp.standard_form(CFG, WEIGHTS, to_jax(pb)))
+    sq = jax.jit(nrmp.standard_form, static_argnums=0)(CFG, WEIGHTS, to_jax(pb))
+    sq = jax.tree.map(lambda a: np.asarray(a, float), sq)
     v = cp.Variable(sq.q.shape[0])
     Q = 0.5 * (sq.Q + sq.Q.T) + 1e-9 * np.eye(len(sq.q))
     qp = cp.Problem(cp.Minimize(0.5 * cp.quad_form(v, cp.psd_wrap(Q)) + sq.q @ v), [sq.G @ v <= sq.h])

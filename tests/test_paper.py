@@ -229,16 +229,19 @@ def test_bad_values_fail_with_one_line(tmp_path, args, key):
 
 def test_paper_tables_end_to_end(tmp_path):
     out = tmp_path / "out"
-    res = _run("episodes=1", "max_steps=5", "~tables.II", "~tables.III", "tables.I.cases=[case1]",
+    # Table III with two of its planners (the cheapest to compile; Table I's planners are the
+    # same machinery), and its left-out RDA column
+    res = _run("episodes=1", "max_steps=5", "~tables.I", "~tables.II", "tables.III.cases=[case1]",
+               "tables.III.columns=[{variant:dwa,paper:DWA},{variant:neupan_ref,paper:NeuPAN}]",
                f"out_dir={out}", cwd=tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
     report = json.loads((out / "paper_tables.json").read_text())
-    assert [(c["case"], c["variants"]) for c in report["cells"]] == [("case1", ["neupan_ref"]),
-                                                                    ("case1", ["mfneupan"])]
+    assert [(c["case"], c["variants"]) for c in report["cells"]] == [("case1", ["dwa"]),
+                                                                    ("case1", ["neupan_ref"])]
     assert all(len(c["episodes"]) == 1 and c["episodes"][0]["steps"] == 5 for c in report["cells"])
     (table,) = report["tables"]
-    assert table["name"] == "I" and len(table["rows"]) == 2 and len(table["comparisons"]) == 1
+    assert table["name"] == "III" and len(table["rows"]) == 2 and len(table["comparisons"]) == 1
     md = (out / "paper_tables.md").read_text()
-    assert "### Table I" in md and report["command"] in md
+    assert "### Table III" in md and report["command"] in md and "RDA Planner" in md
     assert report["command"].startswith("python eval/paper_tables.py episodes=1 max_steps=5")
     assert (out / "paper_tables.png").stat().st_size > 1000

@@ -347,12 +347,12 @@ def test_vmap_over_a_batch_of_states(params):
     path = pl.make_path(CFG, [[0, 0, 0], [10, 0, 0]])
     poses = jnp.stack([jnp.array([0.2 * i, 0.1 * (i - 4), 0.05 * i]) for i in range(8)])
     states = jax.jit(jax.vmap(lambda p: pl.init_state(CFG, path, p)))(poses)
-    pts = jnp.asarray([[5.0, 0.5], [6.0, -1.0], [4.0, 2.0]])
-    mask = jnp.ones((3,), bool)
-    batched = jax.jit(jax.vmap(lambda s, p: pl.step(params, CFG, s, p, pts, mask)))(states, poses)
+    # the padded inputs of the other tests: the unbatched step below is their compiled program
+    args = _padded(np.asarray([[5.0, 0.5], [6.0, -1.0], [4.0, 2.0]]))
+    batched = jax.jit(jax.vmap(lambda s, p: pl.step(params, CFG, s, p, *args)))(states, poses)
     assert batched.action.shape == (8, 2)
     assert batched.opt_states.shape == (8, CFG.receding + 1, 3)
-    one = pl.step_jit(params, CFG, jax.tree.map(lambda x: x[3], states), poses[3], pts, mask)
+    one = pl.step_jit(params, CFG, jax.tree.map(lambda x: x[3], states), poses[3], *args)
     np.testing.assert_allclose(np.asarray(batched.action[3]), np.asarray(one.action), atol=1e-3)
     assert np.all(np.isfinite(np.asarray(batched.action)))
 
@@ -480,12 +480,13 @@ def test_stall_break_waits_while_a_mover_is_near(dune):
     disc = np.array([3.0, -2.5]) + 0.3 * np.stack(
         [np.cos(np.linspace(0, 2 * np.pi, 12, endpoint=False)),
          np.sin(np.linspace(0, 2 * np.pi, 12, endpoint=False))], 1)
-    mover = (disc, np.array([0.0, 0.5]))
     cfg = pl.PlannerConfig(**_GUARD, stall_break_time=2.0)
-    _, pose, _, _, breaks = _baffle_run(dune, cfg, mover, steps=150)
+    assert cfg.stall_break_radius == 5.0
+    _, pose, _, _, breaks = _baffle_run(dune, cfg, (disc, np.array([0.0, 0.5])), steps=150)
     assert not breaks.any() and pose[0] < 6.0
-    far = pl.PlannerConfig(**_GUARD, stall_break_time=2.0, stall_break_radius=1.0)
-    _, _, _, _, breaks = _baffle_run(dune, far, mover, steps=150)
+    # the same mover 7 m further back, beyond the radius of the parked robot: the break runs
+    # (the same config: one compiled planner for these tests)
+    _, _, _, _, breaks = _baffle_run(dune, cfg, (disc - [7.0, 0.0], np.array([0.0, 0.5])), steps=150)
     assert breaks.any()
 
 
@@ -544,7 +545,9 @@ def test_guard_outruns_a_head_on_mover(dune):
     the guard sees the plan's clearance vanish within its horizon and backs away faster."""
     hit, _, _ = _corridor_run(dune, CFG, 0.6)
     assert hit <= 0.0
-    guard = pl.PlannerConfig(guard_horizon=10, guard_speeds=(-1.0, -0.6, 0.0, 0.5, 1.0, 2.0))
+    # (the stall break of the baffle tests is on as well -- one compiled planner for these
+    # tests -- and stays idle: a mover is near)
+    guard = pl.PlannerConfig(**_GUARD, stall_break_time=2.0)
     mover, walls, guarded = _corridor_run(dune, guard, 0.6)
     assert guarded > 0
     # (backing off while turning brings a corner within 9 cm of a wall; the 384 points exceed
@@ -552,8 +555,10 @@ def test_guard_outruns_a_head_on_mover(dune):
     assert mover > 0.1 and walls > 0.05
 
 
+@pytest.mark.slow
 def test_planner_remembers_sensor_poses(dune):
-    """``seen_poses`` is a ring of the sensor's poses, newest first; the mount offset applies."""
+    """``seen_poses`` is a ring of the sensor's poses, newest first; the mount offset applies
+    (the planner's wiring; the ring itself: test_policies, without a planner compile)."""
     cfg = pl.PlannerConfig(guard_horizon=10, guard_unseen_speed=1.0, guard_unseen_frames=3,
                            guard_unseen_sensor=(0.5, 0.0, 0.1))
     planner = pl.Planner(cfg=cfg, dune=dune)

@@ -165,6 +165,35 @@ def test_guard_choice_prefers_seen_space():
     assert choose(jnp.array([0.1, 0.15, 0.05, 0.0]), gap, jnp.array([5.0, -3.0, 5.0, 5.0])) == 1
 
 
+def test_remember_sensor_pose_is_a_ring_newest_first():
+    """``seen_poses``: the sensor's poses (the mount offset applied), newest first, the oldest
+    dropped; without the unseen margin nothing is remembered."""
+    cfg = pl.PlannerConfig(guard_horizon=10, guard_unseen_speed=1.0, guard_unseen_frames=3,
+                           guard_unseen_sensor=(0.5, 0.0, 0.1))
+    seen, valid = jnp.zeros((3, 3)), jnp.zeros((3,), bool)
+    poses = [(0.0, 0.0, 0.0), (0.2, 0.0, math.pi / 2), (1.0, 1.0, math.pi), (2.0, 0.0, 0.0)]
+    for p in poses[:2]:
+        seen, valid = P.remember_sensor_pose(cfg, jnp.asarray(p), seen, valid)
+    np.testing.assert_array_equal(np.asarray(valid), [True, True, False])
+    np.testing.assert_allclose(np.asarray(seen[:2]), [[0.2, 0.5, math.pi / 2 + 0.1], [0.5, 0.0, 0.1]],
+                               atol=1e-6)
+    for p in poses[2:]:
+        seen, valid = P.remember_sensor_pose(cfg, jnp.asarray(p), seen, valid)
+    assert np.asarray(valid).all()
+    np.testing.assert_allclose(np.asarray(seen), [[2.5, 0.0, 0.1], [0.5, 1.0, math.pi + 0.1],
+                                                  [0.2, 0.5, math.pi / 2 + 0.1]], atol=1e-6)
+    off = pl.PlannerConfig()
+    same = P.remember_sensor_pose(off, jnp.ones(3), jnp.zeros((off.guard_unseen_frames, 3)),
+                                  jnp.zeros((off.guard_unseen_frames,), bool))
+    assert not np.asarray(same[1]).any()
+    with pytest.raises(ValueError, match="guard_unseen"):
+        pl.PlannerConfig(guard_unseen_speed=-1.0)
+    with pytest.raises(ValueError, match="guard_horizon"):
+        pl.PlannerConfig(guard_unseen_speed=1.0)  # the guard is off
+    with pytest.raises(ValueError, match="guard_unseen"):
+        pl.PlannerConfig(guard_unseen_fov_range=0.0)
+
+
 def _ref(cfg, pose=(0.0, 0.0, 0.0), progress=0.0, end=20.0):
     path = pl.make_path(cfg, [[0.0, 0.0, 0.0], [end, 0.0, 0.0]])
     return pl._reference(cfg, path, jnp.asarray(pose, jnp.float32), jnp.float32(progress))
