@@ -461,6 +461,47 @@ def _schedule(cfg: DuneTrainConfig):
     )
 
 
+_dual_labels_jit = jax.jit(dual_labels)
+
+
+def _optimizer(cfg: DuneTrainConfig):
+    return optax.adam(_schedule(cfg))
+
+
+@functools.lru_cache(maxsize=8)
+def _train_chunk(cfg: DuneTrainConfig, batch_size: int):
+    """The jitted training chunk (``lax.scan`` over steps) for one training setting: the data
+    are arguments, so a second training with the same setting (another seed or robot of the
+    same size) runs the compiled program again instead of compiling one with the data baked in."""
+    opt = _optimizer(cfg)
+    w = (cfg.w_mu, cfg.w_dist, cfg.w_lam, cfg.w_obj)
+
+    @jax.jit
+    def chunk(params, state, opt_state, points, mu_star, dist_star, keys):
+        n = points.shape[0]
+
+        def loss_fn(state, idx, k):
+            p = params.replace(state=state)
+            return dune_loss(p, points[idx], mu_star[idx], dist_star[idx], k, w)
+
+        def one_step(carry, k):
+            state, opt_state = carry
+            k_idx, k_rot = jax.random.split(k)
+            if batch_size >= n:
+                idx = jnp.arange(n)
+            else:
+                idx = jax.random.randint(k_idx, (batch_size,), 0, n)
+            (loss, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(state, idx, k_rot)
+            updates, opt_state = opt.update(grads, opt_state, state)
+            state = optax.apply_updates(state, updates)
+            return (state, opt_state), dict(terms, loss=loss)
+
+        (state, opt_state), logs = jax.lax.scan(one_step, (state, opt_state), keys)
+        return state, opt_state, jax.tree.map(lambda x: x[-1], logs)
+
+    return chunk
+
+
 def train_dune(
     robot: Robot,
     net_cfg: DuneConfig = DuneConfig(),
@@ -487,38 +528,16 @@ def train_dune(
     G = jnp.asarray(robot.G, jnp.float32)
     h = jnp.asarray(robot.h, jnp.float32)
     points = sample_points(robot, train_cfg, k_data)
-    mu_star, dist_star = jax.jit(dual_labels)(points, G, h)
+    mu_star, dist_star = _dual_labels_jit(points, G, h)
     jax.block_until_ready(dist_star)
     label_seconds = time.perf_counter() - t0
 
     params = init_dune(robot, net_cfg, k_init)
     schedule = _schedule(train_cfg)
-    opt = optax.adam(schedule)
-    opt_state = opt.init(params.state)
+    opt_state = _optimizer(train_cfg).init(params.state)
     n = points.shape[0]
     bs = n if train_cfg.batch_size <= 0 or train_cfg.batch_size >= n else train_cfg.batch_size
-    w = (train_cfg.w_mu, train_cfg.w_dist, train_cfg.w_lam, train_cfg.w_obj)
-
-    def loss_fn(state, idx, k):
-        p = params.replace(state=state)
-        return dune_loss(p, points[idx], mu_star[idx], dist_star[idx], k, w)
-
-    def one_step(carry, k):
-        state, opt_state = carry
-        k_idx, k_rot = jax.random.split(k)
-        if bs == n:
-            idx = jnp.arange(n)
-        else:
-            idx = jax.random.randint(k_idx, (bs,), 0, n)
-        (loss, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(state, idx, k_rot)
-        updates, opt_state = opt.update(grads, opt_state, state)
-        state = optax.apply_updates(state, updates)
-        return (state, opt_state), dict(terms, loss=loss)
-
-    @jax.jit
-    def chunk(state, opt_state, keys):
-        (state, opt_state), logs = jax.lax.scan(one_step, (state, opt_state), keys)
-        return state, opt_state, jax.tree.map(lambda x: x[-1], logs)
+    chunk = _train_chunk(dataclasses.replace(train_cfg, seed=0), bs)  # the seed is data
 
     state = params.state
     step = 0
@@ -527,7 +546,7 @@ def train_dune(
     while step < train_cfg.steps:
         m = min(chunk_len, train_cfg.steps - step)
         keys = jax.random.split(jax.random.fold_in(k_train, step), m)
-        state, opt_state, last = chunk(state, opt_state, keys)
+        state, opt_state, last = chunk(params, state, opt_state, points, mu_star, dist_star, keys)
         step += m
         logs = {k: float(v) for k, v in last.items()}
         logs["lr"] = float(schedule(step))

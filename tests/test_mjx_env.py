@@ -57,8 +57,9 @@ def test_lidar_matches_ray_disc_intersection():
         active=jnp.array([True, True, True]),
     )
     pose = jnp.array([0.5, -0.5, 0.3], jnp.float32)
-    data = M._place(env, mjx.make_data(env.model), M.obstacle_positions(scene, 0, cfg.dt))
-    points, hit, obstacle = jax.jit(lambda d, p: M.lidar_scan(env, d, p))(data, pose)
+    # one program (op by op, make_data and the placement compile dozens of small ones)
+    points, hit, obstacle = jax.jit(lambda p: M.lidar_scan(
+        env, M._place(env, mjx.make_data(env.model), M.obstacle_positions(scene, 0, cfg.dt)), p))(pose)
     centres = np.asarray(scene.obstacle_pos, np.float64)
     o = np.asarray(pose[:2], np.float64)
     n_hits = 0
@@ -138,8 +139,9 @@ def test_turning_movers_change_course_and_move_by_their_velocities():
     assert changed.mean() == pytest.approx(cfg.turn_rate * cfg.dt, abs=0.03)  # 0.2 per step
     assert dh[np.broadcast_to(~static[:, None], dh.shape)].max() <= cfg.turn_angle + 1e-4
     one = jax.tree.map(lambda a: a[0], s)
+    positions = jax.jit(lambda t: M.obstacle_positions(one, t, cfg.dt))
     for t in (0, 1, 17, 49, 50, 53):  # positions integrate the per-step velocities
-        got = np.asarray(M.obstacle_positions(one, t, cfg.dt))
+        got = np.asarray(positions(t))
         want = np.asarray(one.obstacle_pos) + cfg.dt * (vel[0, :t].sum(0) + max(t - 50, 0) * vel[0, -1])
         act = np.asarray(one.active)
         np.testing.assert_allclose(got[act], want[act], atol=1e-4)

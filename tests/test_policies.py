@@ -4,6 +4,7 @@ escape candidates and the reference's stop rule, against brute-force or hand-che
 
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -15,6 +16,15 @@ from mfneupan_jax.robot import make_robot, point_polygon_distance, rollout
 
 CFG = pl.PlannerConfig()
 ROBOT = make_robot(length=1.6, width=2.0)
+
+# The policies jitted with the config static, as the planner runs them (op by op, each call
+# compiled dozens of small programs).
+_lookahead_clearance = jax.jit(P.lookahead_clearance, static_argnums=0)
+_unseen_margin = jax.jit(P.unseen_margin, static_argnums=0)
+_stall_update = jax.jit(P.stall_update, static_argnums=0)
+_detour_offset = jax.jit(P.detour_offset, static_argnums=0)
+_escape = jax.jit(P.escape, static_argnums=0)
+_reference = jax.jit(pl._reference, static_argnums=0)
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +67,7 @@ def test_guard_lookahead_clearance_is_exact(dune):
     world = pts[None] + (np.arange(T + 1) * dt)[:, None, None] * vel[None]
     valid = rng.random((T + 1, 9)) > 0.3
     valid[:, 0] = True
-    score = P.lookahead_clearance(
+    score = _lookahead_clearance(
         cfg, dune, jnp.asarray(traj, jnp.float32), jnp.asarray(world, jnp.float32), jnp.asarray(valid))
     for c in range(4):
         per_step = [
@@ -101,7 +111,7 @@ def test_unseen_margin_matches_brute_force(dune, alpha):
         seen = np.stack([[-rng.uniform(0, 3), rng.uniform(-1, 1), rng.uniform(-0.5, 0.5)]
                          for _ in range(3)])
         valid = np.array([True, rng.random() > 0.3, True])
-        got = float(P.unseen_margin(cfg, dune, jnp.asarray(traj[None], jnp.float32),
+        got = float(_unseen_margin(cfg, dune, jnp.asarray(traj[None], jnp.float32),
                                       jnp.asarray(seen, jnp.float32), jnp.asarray(valid))[0])
         best = []
         for t in range(1, K + 1):
@@ -133,7 +143,7 @@ def test_unseen_margin_analytic_cases(dune):
     rest = jnp.zeros((1, cfg.receding + 1, 3), jnp.float32)
     only_now = jnp.array([True, False, False])
     seen = jnp.zeros((3, 3), jnp.float32)
-    margin = lambda c, traj, sp, sv: float(P.unseen_margin(c, dune, traj, sp, sv)[0])
+    margin = lambda c, traj, sp, sv: float(_unseen_margin(c, dune, traj, sp, sv)[0])
     assert margin(cfg, rest, seen, only_now) == pytest.approx(-0.8 - 1.0 * K * dt, abs=1e-4)
     back = seen.at[1, 2].set(math.pi)
     # the side midpoints sit on both views' edges: depth 0, oldest-first erosion at t = K
@@ -196,7 +206,7 @@ def test_remember_sensor_pose_is_a_ring_newest_first():
 
 def _ref(cfg, pose=(0.0, 0.0, 0.0), progress=0.0, end=20.0):
     path = pl.make_path(cfg, [[0.0, 0.0, 0.0], [end, 0.0, 0.0]])
-    return pl._reference(cfg, path, jnp.asarray(pose, jnp.float32), jnp.float32(progress))
+    return _reference(cfg, path, jnp.asarray(pose, jnp.float32), jnp.float32(progress))
 
 
 def test_stall_counter_restart_and_relaxation():
@@ -206,15 +216,15 @@ def test_stall_counter_restart_and_relaxation():
     ref = _ref(cfg)  # at rest at the start: progress rate 0
     stall, restarts = jnp.int32(0), []
     for k in range(20):
-        st = P.stall_update(cfg, stall, jnp.int32(k), ref.progress, ref)
+        st = _stall_update(cfg, stall, jnp.int32(k), ref.progress, ref)
         restarts.append(bool(st.restart))
         stall = st.stall
     assert st.cap == 5 + 10 and int(st.stall) == 15 and bool(st.long)
     assert float(st.relax) == pytest.approx(1.0)
     assert [k for k, r in enumerate(restarts) if r] == [4, 9, 14, 19]
-    moving = P.stall_update(cfg, stall, jnp.int32(20), ref.progress - 1.0, ref)
+    moving = _stall_update(cfg, stall, jnp.int32(20), ref.progress - 1.0, ref)
     assert int(moving.stall) == 14
-    off = P.stall_update(pl.PlannerConfig(stall_policy=False), jnp.int32(0), jnp.int32(0),
+    off = _stall_update(pl.PlannerConfig(stall_policy=False), jnp.int32(0), jnp.int32(0),
                          ref.progress, ref)
     assert int(off.stall) == 0 and not bool(off.restart) and float(off.relax) == 0.0
 
@@ -236,14 +246,14 @@ def test_detour_offset_picks_the_nearest_free_side(dune):
     ref = _ref(cfg, progress=0.0)
     wall = jnp.asarray(np.stack([np.full(20, 3.0), np.linspace(-0.5, 3.0, 20)], 1), jnp.float32)
     valid = jnp.ones(20, bool)
-    off, hold = P.detour_offset(cfg, dune, ref, 0.0, 0.0, wall, valid, jnp.array(True))
+    off, hold = _detour_offset(cfg, dune, ref, 0.0, 0.0, wall, valid, jnp.array(True))
     off = float(off)
     assert off < 0  # to the right, the free side
     shifted = np.asarray(P.shift_reference(ref.s_ref, off))
     assert min(_true_clearance(p, np.asarray(wall)) for p in shifted) >= cfg.detour_clearance - 1e-3
     assert float(hold) > 0
     # not stalled and past the hold: the route itself
-    again, _ = P.detour_offset(cfg, dune, ref, off, 0.0, wall, valid, jnp.array(False))
+    again, _ = _detour_offset(cfg, dune, ref, off, 0.0, wall, valid, jnp.array(False))
     assert float(again) == 0.0
 
 
@@ -258,15 +268,15 @@ def test_escape_candidates_and_the_stop_rule(dune):
     valid = jnp.ones((T + 1, 30), bool)
     u, s = jnp.zeros((T, 2), jnp.float32), jnp.zeros((T + 1, 3), jnp.float32)
     d0 = P.min_clearance(dune, pose[None], world[0], valid[0])[0]
-    fwd = P.escape(cfg, dune, pose, jnp.array([1.0, 0.0], jnp.float32), u, s, d0, world, valid,
+    fwd = _escape(cfg, dune, pose, jnp.array([1.0, 0.0], jnp.float32), u, s, d0, world, valid,
                    jnp.array(False))
     assert bool(fwd.danger) and bool(fwd.escaped)
     assert float(fwd.action[0]) == pytest.approx(-cfg.escape_speed)  # backs away from the wall
-    stop = P.escape(pl.PlannerConfig(stop_policy="stop"), dune, pose,
+    stop = _escape(pl.PlannerConfig(stop_policy="stop"), dune, pose,
                     jnp.array([1.0, 0.3], jnp.float32), u, s, d0, world, valid, jnp.array(False))
     np.testing.assert_array_equal(np.asarray(stop.action), [0.0, 0.0])
     assert bool(stop.stop) and bool(stop.danger)
-    far = P.escape(pl.PlannerConfig(stop_policy="stop"), dune, pose,
+    far = _escape(pl.PlannerConfig(stop_policy="stop"), dune, pose,
                    jnp.array([1.0, 0.3], jnp.float32), u, s, jnp.float32(2.0), world + 5.0, valid,
                    jnp.array(False))
     np.testing.assert_allclose(np.asarray(far.action), [1.0, 0.3])
