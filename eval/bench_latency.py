@@ -19,7 +19,10 @@ an explicit environment setting wins):
                      from fresh states), with the NRMP iterations the batch ran
   mjx_rollout        batched MJX closed-loop rollouts (lidar + planner step + ``mjx.step``, the
                      tuner's inner loop) at each of ``mjx_batches``, for each of ``mjx_planners``
-                     (``neupan``; ``mfneupan``: perception in the loop): scene-steps per second
+                     (``neupan``; ``mfneupan``: perception in the loop): scene-steps per second,
+                     ``compile_s`` (lowering + compilation of the batched rollout), ``first_call_s``
+                     and ``recompiled_for_new_seeds_or_weights`` (false: the weights are an
+                     argument, so other seeds and weights run the same program)
   qpax               qpax's interior-point solve of the same NRMP QP beside nrmp.solve, ms per
                      element at each of ``qpax_batches`` (skipped without qpax installed)
   dune_train         training time and validation accuracy of DUNE with configs/train/dune.yaml
@@ -253,19 +256,31 @@ def bench_mjx(planner: planner_lib.Planner, batches, steps: int, repeats: int,
     rows = []
     for name in planners:
         spec = mjx_env.MultiFrameSpec.of(MfNeuPAN(planner)) if name == "mfneupan" else None
-        run = jax.jit(jax.vmap(lambda s: mjx_env.rollout(  # noqa: B023
-            planner.params, planner.cfg, env, s, path, planner_velocities=spec is None,
-            multiframe=spec).poses))  # the tuner's defaults
-        for b in tqdm(batches, desc=f"MJX rollouts ({name})", leave=False):
+        # the weights are an argument, as in the tuner: new weights or seeds reuse the program
+        run = jax.jit(jax.vmap(lambda p, s: mjx_env.rollout(  # noqa: B023
+            p, planner.cfg, env, s, path, planner_velocities=spec is None,
+            multiframe=spec).poses, in_axes=(None, 0)))  # the tuner's defaults
+        for b in tqdm(batches, desc=f"MJX rollouts ({name}, compiling each batch size first)",
+                      leave=False):
             scenes = mjx_env.random_scenes(jax.random.PRNGKey(b), scene_cfg, int(b), planner.robot)
             t0 = time.perf_counter()
-            jax.block_until_ready(run(scenes))
+            lowered = run.lower(planner.params, scenes)
+            lowered.compile()
             compile_s = time.perf_counter() - t0
-            t = _time(lambda: run(scenes), max(1, repeats), 0)  # noqa: B023
+            t0 = time.perf_counter()
+            jax.block_until_ready(run(planner.params, scenes))
+            first_call_s = time.perf_counter() - t0
+            t = _time(lambda: run(planner.params, scenes), max(1, repeats), 0)  # noqa: B023
+            size = run._cache_size()
+            other = mjx_env.random_scenes(jax.random.PRNGKey(b + 1), scene_cfg, int(b), planner.robot)
+            w = planner.params.weights
+            heavier = planner.params._replace(weights=w._replace(rho_1=2.0 * w.rho_1))
+            jax.block_until_ready(run(heavier, other))
             rows.append({"planner": name, "batch": int(b), "steps": steps,
                          "rollout_ms_median": t["median"],
                          "scene_steps_per_s": float(b * steps / (t["median"] * 1e-3)),
-                         "first_call_s": compile_s})
+                         "compile_s": compile_s, "first_call_s": first_call_s,
+                         "recompiled_for_new_seeds_or_weights": run._cache_size() != size})
     return rows
 
 
@@ -350,7 +365,8 @@ def _table(res: dict) -> str:
                      f"{t['nrmp_ms_per_element']:10.3f} ms per solve")
     for t in res.get("mjx_rollout") or []:
         lines.append(f"{'MJX ' + t['planner'] + ' batch ' + str(t['batch']):36s} "
-                     f"{t['scene_steps_per_s']:10.0f} scene-steps/s")
+                     f"{t['scene_steps_per_s']:10.0f} scene-steps/s (compile {t['compile_s']:.1f} s"
+                     f"{', recompiled for new seeds/weights' if t['recompiled_for_new_seeds_or_weights'] else ''})")
     if res.get("dune_train"):
         d = res["dune_train"]
         lines.append(

@@ -185,8 +185,14 @@ def test_rollout_follows_unicycle_kinematics_and_stays_finite(dune):
     ram = M.Scene(obstacle_pos=jnp.array([[-3.5, 0.0], [0.0, 0.0]]),
                   obstacle_vel=jnp.array([[8.0, 0.0], [0.0, 0.0]]), active=jnp.array([True, False]))
     scenes = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), scenes, ram)
-    rec = jax.jit(jax.vmap(lambda s: M.rollout(params, pcfg, env, s, path)))(scenes)
+    run = jax.jit(jax.vmap(lambda p, s: M.rollout(p, pcfg, env, s, path), in_axes=(None, 0)))
+    rec = run(params, scenes)
     assert rec.poses.shape == (4, 20, 3) and rec.actions.shape == (4, 20, 2)
+    # other seeds and other weights: the same compiled rollout (what the tuner relies on)
+    other = M.random_scenes(jax.random.PRNGKey(2), cfg, 4, ROBOT)
+    heavier = params._replace(weights=params.weights._replace(rho_1=800.0, eta=10.0))
+    assert not np.allclose(np.asarray(run(heavier, other).poses), np.asarray(rec.poses))
+    assert run._cache_size() == 1
     clr = np.asarray(rec.clearance[3])
     hit = int(np.argmax(clr < 0))
     assert clr[hit] < 0 and hit < 15  # it was hit, and then stood still (IR-SIM's stop mode)
@@ -425,3 +431,14 @@ def test_mfneupan_rollout_tracks_movers_replays_through_the_controller_and_the_o
     with pytest.raises(ValueError, match="horizon"):
         bad = spec._replace(multiframe=dataclasses.replace(spec.multiframe, horizon=pcfg.receding + 1))
         M.rollout(mfneupan.planner.params, pcfg, env, one, path, multiframe=bad)
+
+
+def test_make_env_logs_no_device_notice(caplog):
+    """``mjx.put_model``'s INFO line on the root logger stays out of the entry points' output."""
+    import logging
+
+    with caplog.at_level(logging.INFO):
+        M.make_env(M.MjxSceneConfig(num_obstacles=2), ROBOT)
+        logging.getLogger().info("after")  # the root logger itself is left as it was
+    msgs = [r.getMessage() for r in caplog.records]
+    assert "after" in msgs and not any("default device" in m for m in msgs)

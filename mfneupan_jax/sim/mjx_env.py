@@ -59,7 +59,9 @@ The planner must use ``pan_early_exit=False`` to be differentiated (its default 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import logging
 import math
 from typing import NamedTuple
 
@@ -277,8 +279,26 @@ def make_env(cfg: MjxSceneConfig, robot: Robot) -> MjxEnv:
     body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "robot")
     geoms = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"obstacle{i}")
                       for i in range(cfg.num_obstacles)])
-    return MjxEnv(model=mjx.put_model(m), cfg=cfg, robot=robot, robot_body=int(body),
-                  obstacle_geoms=geoms)
+    with _without_device_notice():
+        model = mjx.put_model(m)
+    return MjxEnv(model=model, cfg=cfg, robot=robot, robot_body=int(body), obstacle_geoms=geoms)
+
+
+class _DeviceNotice(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith("Using JAX default device")
+
+
+@contextlib.contextmanager
+def _without_device_notice():
+    """``mjx.put_model`` logs "Using JAX default device: cpu:0." at INFO on the root logger
+    (inside the entry points' progress bars); held back while it runs."""
+    root, notice = logging.getLogger(), _DeviceNotice()
+    root.addFilter(notice)
+    try:
+        yield
+    finally:
+        root.removeFilter(notice)
 
 
 def random_scenes(key: jax.Array, cfg: MjxSceneConfig, batch: int, robot: Robot) -> Scene:
