@@ -149,8 +149,9 @@ def test_static_memory_points_join_the_set_as_source_3():
 
 
 def test_no_recompile_and_vmap():
-    pcfg, qcfg, mcfg = P.PerceptionConfig(), Q.PredictionConfig(), MF.MultiFrameConfig()
-    f = jax.jit(MF.perceive_predict, static_argnums=(0, 1, 2))
+    # the configs of the union test: its compiled program (the module's jitted _pp)
+    pcfg, qcfg, mcfg = P.PerceptionConfig(), Q.PredictionConfig(), MF.MultiFrameConfig(max_points=400)
+    f = _pp
     rng = np.random.default_rng(1)
     state, key = P.init_state(pcfg), jax.random.PRNGKey(0)
     sizes = []
