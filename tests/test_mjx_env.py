@@ -327,9 +327,7 @@ def test_tune_weights_entry_point_writes_results(tmp_path):
     assert "held-out scenes" in res.stdout
     assert out["settings"]["planner_velocities"] is True  # single frame: true velocities by default
     assert out["settings"]["multiframe_perception"] is False
-    bad = subprocess.run(cmd[:2] + ["tune.names=[rho1]", f"hydra.run.dir={tmp_path}/b"],
-                         cwd=tmp_path, env=env, capture_output=True, text=True)
-    assert bad.returncode != 0 and "unknown weight" in bad.stderr
+    # (unknown weight names: test_tune_config_and_log_weights_validate)
 
 
 @pytest.mark.slow

@@ -219,8 +219,10 @@ def _run(*args, cwd):
                           capture_output=True, text=True, cwd=cwd, check=False)
 
 
-@pytest.mark.parametrize("args, key", [(["workers=-2"], "workers=-2"), (["tables.I.cases=[case9]"], "case9")])
+@pytest.mark.parametrize("args, key", [(["workers=-2"], "workers=-2")])
 def test_bad_values_fail_with_one_line(tmp_path, args, key):
+    """The entry point's error line (the checks themselves, unknown cases included:
+    test_check_tables_and_plan_cells)."""
     res = _run(*args, cwd=tmp_path)
     assert res.returncode == 2, res.stderr
     last = [ln for ln in res.stderr.splitlines() if ln.strip()][-1]
