@@ -3,11 +3,12 @@ one device: equality per scene and speed. Not a test; prints a table and writes 
 
     python eval/bench_sharding.py               # 2 host CPU devices (forced), batch 8, 40 steps
     python eval/bench_sharding.py 16 60         # batch, steps
+    python eval/bench_sharding.py 8 40 early    # the planner's early-exit loops (lax.while_loop)
 
 On a CPU host it splits the process's XLA work over ``--xla_force_host_platform_device_count=2``
 devices (one thread each), set below before jax is imported; on GPU/TPU hosts set
 ``MFNEUPAN_SHARD_DEVICES=0`` to keep the real devices. The rollout is the tuner's (fixed-length
-PAN loop, ``pan_early_exit=False``).
+PAN loop, ``pan_early_exit=False``), or with ``early`` the planner's default early-exit loops.
 """
 
 from __future__ import annotations
@@ -40,14 +41,14 @@ def _timed(f, *args):
     return out, time.perf_counter() - t0
 
 
-def main(batch: int = 8, steps: int = 40) -> dict:
+def main(batch: int = 8, steps: int = 40, early_exit: bool = False) -> dict:
     devices = jax.devices()
     if batch % len(devices):
         raise SystemExit(f"error: batch {batch} must be a multiple of the {len(devices)} devices")
     robot = make_robot(length=1.6, width=2.0)
     cfg = M.MjxSceneConfig(num_obstacles=4, steps=steps)
     env = M.make_env(cfg, robot)
-    pcfg = P.PlannerConfig(pan_early_exit=False)
+    pcfg = P.PlannerConfig(pan_early_exit=early_exit)
     path = P.make_path(pcfg, np.array([[0, 0, 0], [cfg.route_length, 0, 0]]))
     params = P.PlannerParams(weights=P.PlannerWeights(), dune=load_dune()[0])
     scenes = M.random_scenes(jax.random.PRNGKey(1), cfg, batch, robot)
@@ -67,7 +68,7 @@ def main(batch: int = 8, steps: int = 40) -> dict:
     slices = np.concatenate([np.asarray(run(params, jax.tree.map(lambda a: a[i:i + per], scenes)))  # noqa: B023
                              for i in range(0, batch, per)])
     res = {
-        "devices": len(devices), "batch": batch, "steps": steps,
+        "devices": len(devices), "batch": batch, "steps": steps, "pan_early_exit": early_exit,
         "one_device_s": t_one, "sharded_s": t_shard, "speedup": t_one / t_shard,
         "max_diff_sharded_vs_device_slices_m": float(np.max(np.abs(np.asarray(shard) - slices))),
         "max_diff_sharded_vs_one_device_m": float(jnp.max(jnp.abs(shard - one))),
@@ -80,7 +81,7 @@ def main(batch: int = 8, steps: int = 40) -> dict:
 
 if __name__ == "__main__":
     args = [int(a) for a in sys.argv[1:3]]
-    out = main(*args)
+    out = main(*args, early_exit="early" in sys.argv[3:])
     path = os.environ.get("MFNEUPAN_BENCH_OUT", "bench_sharding.json")
     with open(path, "w") as f:
         json.dump(out, f, indent=1)
