@@ -82,7 +82,8 @@ def main(batch: int = 8, steps: int = 40, early_exit: bool = False) -> dict:
 if __name__ == "__main__":
     args = [int(a) for a in sys.argv[1:3]]
     out = main(*args, early_exit="early" in sys.argv[3:])
-    path = os.environ.get("MFNEUPAN_BENCH_OUT", "bench_sharding.json")
+    path = os.environ.get("MFNEUPAN_BENCH_OUT", "results/bench_sharding.json")
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     with open(path, "w") as f:
         json.dump(out, f, indent=1)
     print(f"wrote {path}")
