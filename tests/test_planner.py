@@ -570,9 +570,4 @@ def test_planner_remembers_sensor_poses(dune):
     np.testing.assert_array_equal(np.asarray(st.seen_valid), [True, True, False])
     np.testing.assert_allclose(np.asarray(st.seen_poses[:2]),
                                [[0.2, 0.5, math.pi / 2 + 0.1], [0.5, 0.0, 0.1]], atol=1e-5)
-    with pytest.raises(ValueError, match="guard_unseen"):
-        pl.PlannerConfig(guard_unseen_speed=-1.0)
-    with pytest.raises(ValueError, match="guard_horizon"):
-        pl.PlannerConfig(guard_unseen_speed=1.0)  # the guard is off
-    with pytest.raises(ValueError, match="guard_unseen"):
-        pl.PlannerConfig(guard_unseen_fov_range=0.0)
+    # (the unseen-margin config errors: test_policies' ring test)
