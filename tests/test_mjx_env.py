@@ -432,11 +432,15 @@ def test_mfneupan_rollout_tracks_movers_replays_through_the_controller_and_the_o
 
 
 def test_make_env_logs_no_device_notice(caplog):
-    """``mjx.put_model``'s INFO line on the root logger stays out of the entry points' output."""
+    """MJX's INFO line on its device choice (put_model, make_data) stays out of the entry
+    points' output."""
     import logging
 
+    from mujoco import mjx
+
     with caplog.at_level(logging.INFO):
-        M.make_env(M.MjxSceneConfig(num_obstacles=2), ROBOT)
-        logging.getLogger().info("after")  # the root logger itself is left as it was
+        env = M.make_env(M.MjxSceneConfig(num_obstacles=2), ROBOT)
+        jax.eval_shape(lambda: mjx.make_data(env.model, impl=M._IMPL))  # as the rollout calls it
+        logging.getLogger().info("after")
     msgs = [r.getMessage() for r in caplog.records]
     assert "after" in msgs and not any("default device" in m for m in msgs)

@@ -59,9 +59,7 @@ The planner must use ``pan_early_exit=False`` to be differentiated (its default 
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import logging
 import math
 from typing import NamedTuple
 
@@ -252,6 +250,9 @@ def _mjcf(cfg: MjxSceneConfig, robot: Robot) -> str:
 </mujoco>"""
 
 
+_IMPL = "jax"  # MJX's implementation: the JAX one (CPU, GPU, TPU)
+
+
 def _mjx():
     """``mujoco.mjx``, imported without its "Failed to import warp" prints (the optional GPU
     backend, absent on CPU installs)."""
@@ -279,26 +280,10 @@ def make_env(cfg: MjxSceneConfig, robot: Robot) -> MjxEnv:
     body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "robot")
     geoms = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"obstacle{i}")
                       for i in range(cfg.num_obstacles)])
-    with _without_device_notice():
-        model = mjx.put_model(m)
-    return MjxEnv(model=model, cfg=cfg, robot=robot, robot_body=int(body), obstacle_geoms=geoms)
-
-
-class _DeviceNotice(logging.Filter):
-    def filter(self, record: logging.LogRecord) -> bool:
-        return not str(record.msg).startswith("Using JAX default device")
-
-
-@contextlib.contextmanager
-def _without_device_notice():
-    """``mjx.put_model`` logs "Using JAX default device: cpu:0." at INFO on the root logger
-    (inside the entry points' progress bars); held back while it runs."""
-    root, notice = logging.getLogger(), _DeviceNotice()
-    root.addFilter(notice)
-    try:
-        yield
-    finally:
-        root.removeFilter(notice)
+    # the implementation named (MJX's JAX one): unnamed, MJX logs its device choice at INFO on
+    # the root logger, inside the entry points' progress bars
+    return MjxEnv(model=mjx.put_model(m, impl=_IMPL), cfg=cfg, robot=robot, robot_body=int(body),
+                  obstacle_geoms=geoms)
 
 
 def random_scenes(key: jax.Array, cfg: MjxSceneConfig, batch: int, robot: Robot) -> Scene:
@@ -499,7 +484,7 @@ def rollout(
     m = env.model
     start = jnp.asarray(cfg.start, jnp.float32)
     goal = jnp.asarray(cfg.goal, jnp.float32)
-    data = mjx.make_data(m).replace(qpos=start)
+    data = mjx.make_data(m, impl=_IMPL).replace(qpos=start)
     pstate = planner_lib.init_state(planner_cfg, path, start)
     collided = jnp.zeros((), bool)
     if multiframe is None:
