@@ -20,7 +20,8 @@ an explicit environment setting wins):
   mjx_rollout        batched MJX closed-loop rollouts (lidar + planner step + ``mjx.step``, the
                      tuner's inner loop) at each of ``mjx_batches``, for each of ``mjx_planners``
                      (``neupan``; ``mfneupan``: perception in the loop): scene-steps per second,
-                     ``compile_s`` (lowering + compilation of the batched rollout), ``first_call_s``
+                     ``compile_s`` (tracing + compilation of the batched rollout: the first call
+                     less one timed rollout), ``first_call_s``
                      and ``recompiled_for_new_seeds_or_weights`` (false: the weights are an
                      argument, so other seeds and weights run the same program)
   qpax               qpax's interior-point solve of the same NRMP QP beside nrmp.solve, ms per
@@ -264,13 +265,10 @@ def bench_mjx(planner: planner_lib.Planner, batches, steps: int, repeats: int,
                       leave=False):
             scenes = mjx_env.random_scenes(jax.random.PRNGKey(b), scene_cfg, int(b), planner.robot)
             t0 = time.perf_counter()
-            lowered = run.lower(planner.params, scenes)
-            lowered.compile()
-            compile_s = time.perf_counter() - t0
-            t0 = time.perf_counter()
             jax.block_until_ready(run(planner.params, scenes))
             first_call_s = time.perf_counter() - t0
             t = _time(lambda: run(planner.params, scenes), max(1, repeats), 0)  # noqa: B023
+            compile_s = max(first_call_s - t["median"] * 1e-3, 0.0)  # the first call less one rollout
             size = run._cache_size()
             other = mjx_env.random_scenes(jax.random.PRNGKey(b + 1), scene_cfg, int(b), planner.robot)
             w = planner.params.weights
