@@ -1,0 +1,177 @@
+"""Closed-loop evaluation of an IR-SIM world YAML in MJX, the episodes batched.
+
+    python eval/run_batch.py world=../shared/anchors/irsim_worlds/dyna_non_obs/env.yaml \
+        route=../shared/anchors/irsim_worlds/dyna_non_obs/reference_planner.yaml \
+        planner=mfneupan episodes=1000
+    python eval/run_batch.py world=random_dynamic planner=neupan episodes=64 batch=32
+
+The same world YAMLs, planner configs, episode rules and per-episode JSON keys as
+``eval/run_irsim.py`` (:mod:`mfneupan_jax.sim.mjx_world`): writes a JSON
+{"episodes", "summary", "settings"}, a CSV and a PNG beside it, and prints a table;
+``eval/compare_runs.py`` compares it with an IR-SIM run (as distributions: a seed draws a
+different scene in each simulator). Episodes run ``batch`` at a time in one compiled program,
+sharded over the local devices; on a CPU host the process gets one XLA device per core
+(``--xla_force_host_platform_device_count``, set below before jax is imported; set
+``MFNEUPAN_SHARD_DEVICES=1`` to keep one). Relative paths are resolved against the directory you
+launched from.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+if "XLA_FLAGS" not in os.environ:
+    _n = int(os.environ.get("MFNEUPAN_SHARD_DEVICES", "0")) or len(os.sched_getaffinity(0))
+    os.environ["XLA_FLAGS"] = (f"--xla_force_host_platform_device_count={_n} "
+                               "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+
+import csv  # noqa: E402
+import json  # noqa: E402
+import logging  # noqa: E402
+import pathlib  # noqa: E402
+import platform  # noqa: E402
+import time  # noqa: E402
+
+import hydra  # noqa: E402
+from hydra.core.hydra_config import HydraConfig  # noqa: E402
+from hydra.utils import get_original_cwd  # noqa: E402
+from omegaconf import DictConfig, OmegaConf  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from mfneupan_jax import cli  # noqa: E402
+from mfneupan_jax import sim  # noqa: E402
+
+log = logging.getLogger(__name__)
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _abs(path: str) -> pathlib.Path:
+    p = pathlib.Path(path).expanduser()
+    return p if p.is_absolute() else pathlib.Path(get_original_cwd()) / p
+
+
+def run(world, route, name: str, planner_cfg: dict, robot_cfg: dict, seeds: list[int], batch: int,
+        max_steps: int, arrive_threshold: float, devices: int | None = None,
+        record_trajectory: bool = False, progress_bar: bool = True) -> dict:
+    """Runs ``seeds`` in chunks of ``batch`` -> ``{"episodes", "summary", "timing"}``."""
+    import jax  # noqa: PLC0415
+    import jax.numpy as jnp  # noqa: PLC0415
+    import numpy as np  # noqa: PLC0415
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: PLC0415
+
+    from mfneupan_jax.sim import mjx_world, worlds  # noqa: PLC0415
+    from mfneupan_jax.sim.metrics import _polyline_length  # noqa: PLC0415
+
+    spec = worlds.load_world(world)
+    goal = None if spec.robot_goal is None else np.asarray(spec.robot_goal, np.float64)
+    full = sim.build_route(np.asarray(spec.robot_start, np.float64), goal, route)
+    bp = mjx_world.batch_planner(name, planner_cfg, robot_cfg)
+    runner = mjx_world.make_batch_runner(spec, bp, full.waypoints, full.curve_style, full.min_radius,
+                                         max_steps, arrive_threshold, record_trajectory)
+    devs = jax.local_devices()[: devices or None]
+    if batch % len(devs):
+        raise ValueError(f"batch={batch} must be a multiple of the {len(devs)} devices it is sharded over")
+    sharding = NamedSharding(Mesh(np.array(devs), ("batch",)), PartitionSpec("batch"))
+    chunks = [seeds[i:i + batch] for i in range(0, len(seeds), batch)]
+    bar = tqdm(total=len(seeds), unit="ep", disable=not progress_bar,
+               desc=f"{sim.world_tag(world)}/{name} (compiling...)")
+    episodes, run_s, compile_s, slots = [], 0.0, None, 0
+    for chunk in chunks:
+        pad = chunk + [chunk[-1]] * (batch - len(chunk))  # a full chunk: one compiled program
+        keys = jax.device_put(jax.vmap(jax.random.PRNGKey)(jnp.asarray(pad)), sharding)
+        t0 = time.perf_counter()
+        res = jax.block_until_ready(runner(keys))
+        dt = time.perf_counter() - t0
+        if compile_s is None:
+            compile_s = dt
+            bar.set_description(f"{sim.world_tag(world)}/{name} ({len(devs)} device{'s' * (len(devs) > 1)})")
+        else:
+            run_s += dt
+            slots += batch * int(np.max(np.asarray(res.steps)))
+        eps = mjx_world.episode_dicts(res, pad, arrive_threshold, _polyline_length(full.waypoints),
+                                      record_trajectory, full.waypoints)[: len(chunk)]
+        episodes += eps
+        bar.update(len(chunk))
+        bar.set_postfix(ok=sum(e["success"] for e in episodes), coll=sum(e["collision"] for e in episodes))
+    bar.close()
+    if record_trajectory and episodes:
+        import jax  # noqa: PLC0415, F811
+
+        scene = worlds.sample_scene(jax.random.PRNGKey(episodes[0]["seed"]), spec)
+        episodes[0]["obstacles"] = worlds.outlines(spec, scene)
+    steps = sum(e["steps"] for e in episodes[len(chunks[0]):])
+    timing = {
+        "first_chunk_s": compile_s,
+        "note": "the first chunk includes tracing and compilation; the rates below exclude it",
+        "scene_steps_per_s": (steps / run_s) if run_s > 0 else None,
+        "batch_step_slots_per_s": (slots / run_s) if run_s > 0 else None,
+        "devices": len(devs),
+        "batch": batch,
+    }
+    return {"episodes": episodes, "summary": sim.summarize(episodes), "timing": timing}
+
+
+@hydra.main(version_base=None, config_path="../configs", config_name="run_batch")
+@cli.user_errors
+def main(cfg: DictConfig) -> dict:
+    cli.setup()
+    raw = OmegaConf.to_container(cfg, resolve=True)
+    for key, kw in (("episodes", dict(integer=True, minimum=1)), ("seed_start", dict(integer=True, minimum=0)),
+                    ("max_steps", dict(integer=True, minimum=1)), ("arrive_threshold", dict(positive=True)),
+                    ("batch", dict(integer=True, minimum=1))):
+        cli.number(raw, key, **kw)
+    if raw["devices"] is not None:
+        cli.number(raw, "devices", integer=True, minimum=1)
+    name = raw["controller"] or HydraConfig.get().runtime.choices.get("planner")
+    world_arg = str(raw["world"])
+    world = sim.resolve_world(_abs(world_arg) if _abs(world_arg).is_file() else world_arg,
+                              ROOT / "configs" / "worlds")
+    route = sim.load_route(_abs(raw["route"])) if raw["route"] else None
+    out = _abs(raw["out"]) if raw["out"] else pathlib.Path(HydraConfig.get().runtime.output_dir) / (
+        f"batch_{sim.world_tag(world)}_{name}.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    planner_cfg = sim.with_route_settings(
+        raw["planner"], _abs(raw["route"]) if raw["route"] else None,
+        keep=sim.overridden_keys(HydraConfig.get().overrides.task))
+    seeds = list(range(int(raw["seed_start"]), int(raw["seed_start"]) + int(raw["episodes"])))
+    log.info("compiling the batched episode (the first chunk)")
+    record = bool(raw["record_trajectory"]) or bool(raw["plot"])
+    report = run(world, route, name, planner_cfg, raw["robot"], seeds, int(raw["batch"]),
+                 int(raw["max_steps"]), float(raw["arrive_threshold"]), raw["devices"], record,
+                 bool(raw["progress_bar"]))
+    import jax  # noqa: PLC0415
+
+    report["settings"] = {
+        "simulator": "mjx", "world": str(world), "route": str(_abs(raw["route"])) if raw["route"] else None,
+        "controller": name, "seeds": seeds, "batch": int(raw["batch"]),
+        "max_steps": int(raw["max_steps"]), "arrive_threshold": float(raw["arrive_threshold"]),
+        "planner": planner_cfg, "robot": raw["robot"], "versions": sim.versions(),
+        "machine": platform.machine(), "cpu": sim.cpu_name(), "xla_flags": os.environ.get("XLA_FLAGS"),
+        "backend": jax.default_backend(),
+    }
+    if raw["plot"]:
+        from mfneupan_jax.plots import episodes_figure  # noqa: PLC0415
+        episodes_figure(report, title=f"{sim.world_tag(world)} / {name} (MJX)").savefig(out.with_suffix(".png"), dpi=110)
+    if not raw["record_trajectory"]:
+        for ep in report["episodes"]:
+            for k in ("trajectory", "route", "obstacles"):
+                ep.pop(k, None)
+    out.write_text(json.dumps(report, indent=1))
+    header, rows = sim.table_rows(report)
+    with open(out.with_suffix(".csv"), "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        w.writerows(rows)
+    print(sim.format_table(report))
+    t = report["timing"]
+    if t["scene_steps_per_s"] is not None:
+        print(f"{t['scene_steps_per_s']:.0f} scene-steps/s on {t['devices']} device(s) after the first "
+              f"chunk ({t['first_chunk_s']:.1f} s, with compilation)")
+    extra = f", {out.with_suffix('.png')}" if raw["plot"] else ""
+    print(f"wrote {out}, {out.with_suffix('.csv')}{extra}")
+    return report["summary"]
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,305 @@
+"""Batched closed-loop episodes of an IR-SIM world YAML in MJX (the batch engine).
+
+:func:`make_batch_runner` builds, from a :class:`mfneupan_jax.sim.worlds.WorldSpec`, a planner
+and a route, one jitted function ``keys (B, 2) -> EpisodeBatch`` that runs ``B`` episodes side
+by side (``vmap``), each a ``lax.while_loop`` of control steps that stops when every episode of
+the batch has ended. A step does what :func:`mfneupan_jax.sim.episodes.run_episode` does in
+IR-SIM, in the same order:
+
+1. end the episode when the robot collided in a world whose collision mode stops it, or when its
+   centre is within ``arrive_threshold`` of the route end;
+2. cast the lidar exactly against the obstacle shapes (:func:`worlds.lidar_scan`);
+3. run the planner on the returns (single frame: :func:`mfneupan_jax.planner.step` on the world
+   points, with each point's true velocity for ``*_gtvel``; MfNeuPAN:
+   :func:`mfneupan_jax.multiframe.mf_planner_step` on the sensor-frame cloud with perception's
+   state carried from step to step);
+4. move the robot with ``mjx.step`` (a planar base with slide-x, slide-y, hinge-yaw joints,
+   ``qvel = [v cos th, v sin th, w]``, Euler: IR-SIM's diff-drive kinematics) and the obstacles
+   with :func:`worlds.step_obstacles`;
+5. record the path length, the exact clearance (:func:`worlds.robot_clearance`) and the
+   collision.
+
+:func:`episode_dicts` turns the batch into per-episode dicts with the keys of
+``run_episode`` (``success``, ``collision``, ``timeout``, ``steps``, ``collision_step``,
+``path_length_m``, ``min_clearance_m``, ...), so :mod:`eval.compare_runs` compares an MJX run
+with an IR-SIM run. Seeds draw different scenes in the two simulators (``jax.random`` here,
+numpy there): compare them as distributions, not seed by seed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Callable, Mapping, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mfneupan_jax import planner as planner_lib
+from mfneupan_jax.robot import rotation
+from mfneupan_jax.sim import worlds as worlds_lib
+from mfneupan_jax.sim.mjx_env import _IMPL, _mjx, _mjx_numerics
+
+__all__ = ["BatchPlanner", "EpisodeBatch", "batch_planner", "make_batch_runner", "episode_dicts",
+           "robot_model"]
+
+
+@dataclasses.dataclass(frozen=True)
+class BatchPlanner:
+    """What the batched loop runs: the planner (and MfNeuPAN's configs) and its inputs.
+
+    ``multiframe``: a :class:`mfneupan_jax.multiframe.MfNeuPAN` (its perception, prediction and
+    multi-frame configs and seed), or ``None`` for the single-frame planner; ``true_velocities``:
+    hand the planner (or perception) each point's true velocity (the ``*_gtvel`` oracles).
+    """
+
+    planner: Any  # mfneupan_jax.planner.Planner
+    multiframe: Any = None  # mfneupan_jax.multiframe.MfNeuPAN
+    true_velocities: bool = False
+
+
+def batch_planner(name: str, planner_cfg: Mapping[str, Any], robot_cfg: Mapping[str, Any] | None,
+                  checkpoint=None) -> BatchPlanner:
+    """The :class:`BatchPlanner` of a registered controller (``planner=`` config group name).
+
+    Raises:
+      ValueError: a controller the batch engine does not run (``dwa``; one registered by a user).
+    """
+    from mfneupan_jax.sim import controllers as c  # noqa: PLC0415
+
+    factory = c.CONTROLLERS.get(name)
+    cfg = dict(planner_cfg)
+    cfg.pop("from_route", None)
+    robot = None if robot_cfg is None else dict(robot_cfg)
+    if factory in (c._neupan_factory, c._neupan_gtvel_factory):
+        return BatchPlanner(planner_lib.Planner.from_dict(cfg, robot, checkpoint=checkpoint),
+                            None, factory is c._neupan_gtvel_factory)
+    if factory in (c.mfneupan_controller, c.mfneupan_oracle_controller):
+        from mfneupan_jax.multiframe import MfNeuPAN  # noqa: PLC0415
+
+        mf = MfNeuPAN.from_dict(cfg, robot, checkpoint=checkpoint)
+        return BatchPlanner(mf.planner, mf, factory is c.mfneupan_oracle_controller)
+    runs = sorted(k for k, f in c.CONTROLLERS.items() if f in (
+        c._neupan_factory, c._neupan_gtvel_factory, c.mfneupan_controller, c.mfneupan_oracle_controller))
+    raise ValueError(f"controller {name!r} does not run in the batch engine; it runs {runs} "
+                     "(use eval/run_irsim.py for the others)")
+
+
+class EpisodeBatch(NamedTuple):
+    """Per-episode results (leading axis: the batch)."""
+
+    steps: jax.Array  # int, control steps taken
+    collision: jax.Array  # bool
+    collision_step: jax.Array  # int, step after which the robot touched an obstacle (-1: none)
+    path_length: jax.Array  # m
+    min_clearance: jax.Array  # m, exact, 0 in contact
+    final_distance: jax.Array  # m to the route end
+    controller_arrived: jax.Array  # bool, the planner's own flag at the last step
+    stopped_steps: jax.Array  # int
+    stall_break_steps: jax.Array  # int
+    vel_sq: jax.Array  # sum of |v_hat - v|^2 over perceived points (MfNeuPAN)
+    vel_n: jax.Array
+    vel_sq_moving: jax.Array
+    vel_n_moving: jax.Array
+    poses: jax.Array  # (S + 1, 3) the robot's poses (with record_trajectory; else (1, 3))
+
+
+def robot_model():
+    """The robot's MuJoCo model: a planar base (slide x, slide y, hinge yaw), Euler, no contacts."""
+    import mujoco  # noqa: PLC0415
+
+    xml = """<mujoco model="mfneupan_world_robot">
+  <option timestep="0.1" gravity="0 0 0" integrator="Euler"><flag contact="disable"/></option>
+  <worldbody>
+    <body name="robot">
+      <joint name="x" type="slide" axis="1 0 0"/>
+      <joint name="y" type="slide" axis="0 1 0"/>
+      <joint name="yaw" type="hinge" axis="0 0 1"/>
+      <geom type="box" size="0.5 0.5 0.5" contype="0" conaffinity="0" mass="10"/>
+    </body>
+  </worldbody>
+</mujoco>"""
+    return mujoco.MjModel.from_xml_string(xml)
+
+
+def make_batch_runner(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: np.ndarray,
+                      curve_style: str = "line", min_radius: float = 4.0, max_steps: int = 1000,
+                      arrive_threshold: float = 0.1,
+                      record_trajectory: bool = False) -> Callable[[jax.Array], EpisodeBatch]:
+    """A jitted ``run(keys (B, 2)) -> EpisodeBatch`` of ``B`` episodes of ``spec`` (module doc).
+
+    ``waypoints`` ``(M, 3)``: the route from the robot's start (``irsim_env.build_route``).
+    The planner's weights are baked in; new keys (seeds) reuse the compiled program.
+
+    Raises:
+      ValueError: the planner's step time differs from the world's, or the lidar has more beams
+        than the planner takes points.
+    """
+    mjx = _mjx()
+    planner = bp.planner
+    cfg = planner.cfg
+    if abs(cfg.step_time - spec.dt) > 1e-9:
+        raise ValueError(f"planner step_time {cfg.step_time} differs from the world's {spec.dt}")
+    B = spec.lidar.number
+    mf = bp.multiframe
+    limit = cfg.max_input_points if mf is None else mf.multiframe_cfg.max_input_points
+    if B > limit:
+        raise ValueError(f"the lidar has {B} beams, more than the planner's {limit} input points")
+    if mf is not None:
+        from mfneupan_jax import multiframe as multiframe_lib  # noqa: PLC0415
+        from mfneupan_jax import perception as perception_lib  # noqa: PLC0415
+
+        for name, c in (("perception", mf.perception_cfg), ("prediction", mf.prediction_cfg)):
+            if abs(c.dt - spec.dt) > 1e-9:
+                raise ValueError(f"{name}.dt={c.dt} differs from the world's step_time {spec.dt}")
+    model = robot_model()
+    model.opt.timestep = spec.dt
+    m = mjx.put_model(model, impl=_IMPL)
+    start = jnp.asarray(spec.robot_start, jnp.float32)
+    path = planner_lib.make_path(cfg, np.asarray(waypoints, np.float64), curve_style, min_radius)
+    end = jnp.asarray(np.asarray(waypoints, np.float64)[-1, :2], jnp.float32)
+    params = planner.params
+    stops_robot = spec.collision_mode != "unobstructed"
+    S = int(max_steps)
+    rec_len = S + 1 if record_trajectory else 1
+
+    def episode(key):
+        scene = worlds_lib.sample_scene(key, spec)
+        obs = worlds_lib.init_obstacles(scene)
+        data = mjx.make_data(m, impl=_IMPL).replace(qpos=start)
+        pstate = planner_lib.init_state(cfg, path, start)
+        mf_carry = () if mf is None else (perception_lib.init_state(mf.perception_cfg),
+                                          jax.random.PRNGKey(mf.seed))
+        shapes, radius = worlds_lib.obstacle_arrays(scene, obs)
+        clr0 = jnp.min(worlds_lib.robot_clearance(spec, start, shapes, radius))
+        col0 = clr0 <= 0
+        zero_f = jnp.zeros((), jnp.float32)
+        zero_i = jnp.zeros((), jnp.int32)
+        carry = dict(
+            t=zero_i, data=data, pstate=pstate, obs=obs, mf=mf_carry,
+            robot_vel=jnp.zeros(2, jnp.float32), pose=start,
+            collision=col0, collision_step=jnp.where(col0, 0, -1).astype(jnp.int32),
+            path=zero_f, min_clear=jnp.maximum(clr0, 0.0), arrived=jnp.zeros((), bool),
+            stopped=zero_i, breaks=zero_i, vel_sq=zero_f, vel_n=zero_i, vel_sq_mv=zero_f,
+            vel_n_mv=zero_i, poses=jnp.zeros((rec_len, 3), jnp.float32).at[0].set(start),
+        )
+
+        def ended(c):
+            return (c["collision"] & stops_robot) | (jnp.linalg.norm(c["pose"][:2] - end) < arrive_threshold)
+
+        def cond(c):
+            return (c["t"] < S) & ~ended(c)
+
+        def body(c):
+            pose = c["pose"]
+            shapes, radius = worlds_lib.obstacle_arrays(scene, c["obs"])
+            pts, hit, vel, owner = worlds_lib.lidar_scan(spec, pose, shapes, radius, c["obs"].vel)
+            if mf is None:
+                out = planner_lib.step(params, cfg, c["pstate"], pose, pts, hit,
+                                       vel if bp.true_velocities else None)
+                vel_sq, vel_n, vel_sq_mv, vel_n_mv = zero_f, zero_i, zero_f, zero_i
+                mf_new = ()
+            else:
+                pcfg = mf.perception_cfg
+                sensor = jnp.concatenate([pose[:2] + rotation(pose[2]) @ jnp.asarray(pcfg.sensor_offset[:2], jnp.float32),
+                                          pose[2:3] + pcfg.sensor_yaw])
+                cloud = (pts - sensor[None, :2]) @ rotation(sensor[2])
+                r = jnp.linalg.norm(cloud, axis=-1)
+                cmask = hit & (r >= pcfg.range_min) & (r <= pcfg.range_max)
+                cloud = jnp.where(cmask[:, None], cloud, 0.0)
+                per_state, pkey = c["mf"]
+                out, per_state, pkey, _, per = multiframe_lib.mf_planner_step(
+                    params, cfg, pcfg, mf.prediction_cfg, mf.multiframe_cfg, per_state, c["pstate"],
+                    pkey, cloud, cmask, pose, vel if bp.true_velocities else None)
+                mf_new = (per_state, pkey)
+                src = jnp.maximum(per.source_index, 0)
+                seen = per.mask & (per.source_index >= 0) & cmask[src]
+                err = jnp.sum((per.velocities - vel[src]) ** 2, -1)
+                moving = jnp.linalg.norm(vel[src], axis=-1) > 0.05
+                vel_sq = jnp.sum(jnp.where(seen, err, 0.0))
+                vel_n = jnp.sum(seen).astype(jnp.int32)
+                vel_sq_mv = jnp.sum(jnp.where(seen & moving, err, 0.0))
+                vel_n_mv = jnp.sum(seen & moving).astype(jnp.int32)
+            v, w = out.action[0], out.action[1]
+            qvel = jnp.stack([v * jnp.cos(pose[2]), v * jnp.sin(pose[2]), w])
+            with _mjx_numerics():
+                data = mjx.step(m, c["data"].replace(qvel=qvel.astype(c["data"].qvel.dtype)))
+            q = data.qpos[:3]
+            new_pose = jnp.stack([q[0], q[1], worlds_lib._wrap(q[2])]).astype(jnp.float32)
+            data = data.replace(qpos=data.qpos.at[2].set(new_pose[2]))
+            robot_vel = qvel[:2].astype(jnp.float32)
+            obs = worlds_lib.step_obstacles(spec, scene, c["obs"], pose, robot_vel)
+            shapes, radius = worlds_lib.obstacle_arrays(scene, obs)
+            clr = jnp.min(worlds_lib.robot_clearance(spec, new_pose, shapes, radius))
+            t1 = c["t"] + 1
+            hit_now = (clr <= 0) & ~c["collision"]
+            return dict(
+                t=t1, data=data, pstate=out.state, obs=obs, mf=mf_new, robot_vel=robot_vel,
+                pose=new_pose, collision=c["collision"] | (clr <= 0),
+                collision_step=jnp.where(hit_now, t1, c["collision_step"]),
+                path=c["path"] + jnp.linalg.norm(new_pose[:2] - pose[:2]),
+                min_clear=jnp.minimum(c["min_clear"], jnp.maximum(clr, 0.0)),
+                arrived=out.arrived, stopped=c["stopped"] + out.stopped.astype(jnp.int32),
+                breaks=c["breaks"] + out.stats.stall_break.astype(jnp.int32),
+                vel_sq=c["vel_sq"] + vel_sq, vel_n=c["vel_n"] + vel_n,
+                vel_sq_mv=c["vel_sq_mv"] + vel_sq_mv, vel_n_mv=c["vel_n_mv"] + vel_n_mv,
+                poses=(c["poses"].at[jnp.minimum(t1, rec_len - 1)].set(new_pose)
+                       if record_trajectory else c["poses"]),
+            )
+
+        c = jax.lax.while_loop(cond, body, carry)
+        return EpisodeBatch(
+            steps=c["t"], collision=c["collision"], collision_step=c["collision_step"],
+            path_length=c["path"], min_clearance=c["min_clear"],
+            final_distance=jnp.linalg.norm(c["pose"][:2] - end), controller_arrived=c["arrived"],
+            stopped_steps=c["stopped"], stall_break_steps=c["breaks"], vel_sq=c["vel_sq"],
+            vel_n=c["vel_n"], vel_sq_moving=c["vel_sq_mv"], vel_n_moving=c["vel_n_mv"],
+            poses=c["poses"],
+        )
+
+    return jax.jit(jax.vmap(episode))
+
+
+def episode_dicts(batch: EpisodeBatch, seeds, arrive_threshold: float, route_length_m: float,
+                  record_trajectory: bool = False, route=None) -> list[dict]:
+    """Per-episode dicts with ``run_episode``'s keys (step times are ``None``: a batched step
+    serves every episode at once; the run reports its throughput instead)."""
+    b = jax.tree.map(np.asarray, batch)
+    out = []
+    for i, seed in enumerate(seeds):
+        coll = bool(b.collision[i])
+        fd = float(b.final_distance[i])
+        success = fd < arrive_threshold and not coll
+        vn, vnm = int(b.vel_n[i]), int(b.vel_n_moving[i])
+        ep = {
+            "seed": int(seed),
+            "success": bool(success),
+            "collision": coll,
+            "timeout": bool(not success and not coll),
+            "steps": int(b.steps[i]),
+            "collision_step": int(b.collision_step[i]) if b.collision_step[i] >= 0 else None,
+            "path_length_m": round(float(b.path_length[i]), 4),
+            "min_clearance_m": round(float(b.min_clearance[i]), 4),
+            "final_distance_m": round(fd, 4),
+            "controller_arrived": bool(b.controller_arrived[i]),
+            "stopped_steps": int(b.stopped_steps[i]),
+            "stall_break_steps": int(b.stall_break_steps[i]),
+            "phantom_returns": 0,
+            "step_ms_median": None,
+            "step_ms_p95": None,
+            "step_ms_first": None,
+            "step_ms_median_after_first": None,
+            "step_ms_p95_after_first": None,
+            "route_length_m": round(float(route_length_m), 3),
+            "velocity_rmse_mps": math.sqrt(float(b.vel_sq[i]) / vn) if vn else None,
+            "velocity_rmse_moving_mps": math.sqrt(float(b.vel_sq_moving[i]) / vnm) if vnm else None,
+            "id_switches": None,
+        }
+        if record_trajectory:
+            n = int(b.steps[i]) + 1
+            ep["trajectory"] = np.round(b.poses[i, :n], 4).tolist()
+            if route is not None:
+                ep["route"] = np.round(np.asarray(route)[:, :2], 3).tolist()
+        out.append(ep)
+    return out
