@@ -3,6 +3,7 @@
     python eval/compare_runs.py a=results/base.json b=results/variant.json
     python eval/compare_runs.py a=results/suite_np.json b=results/suite_mf.json \
         planner_a=neupan planner_b=mfneupan out=results/compare.json
+    python eval/compare_runs.py a=results/irsim.json b=results/mjx.json paired=false
 
 ``a`` and ``b`` are ``eval/run_irsim.py`` JSONs (one world), ``eval/run_suite.py`` JSONs or the
 reference's per-seed file ``../shared/anchors/neupan_irsim_seeds.json`` (cells matched by world; ``planner_a`` / ``planner_b`` pick the planner where a suite file holds
@@ -12,6 +13,11 @@ lengths on the seeds both complete with a bootstrap interval (``mfneupan_jax.sim
 the comparison as JSON, the per-seed outcomes and paths as CSV, a Markdown table (one row per
 world; the docs' tables are these files) and, per world, a PNG (outcomes per seed, path of b
 against a).
+
+``paired=false`` compares the runs as samples instead (an IR-SIM run against an
+``eval/run_batch.py`` MJX run: the same seed draws a different scene in each): every episode of
+each, two-proportion p-values of the success and collision rates, and the mean path of the
+successes (``mfneupan_jax.sim.stats.compare_unpaired``); JSON and Markdown, no per-seed CSV or PNG.
 """
 
 from __future__ import annotations
@@ -27,7 +33,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from mfneupan_jax import cli
 from mfneupan_jax.sim import world_tag
-from mfneupan_jax.sim.stats import compare_episodes, comparison_markdown
+from mfneupan_jax.sim.stats import compare_episodes, compare_unpaired, comparison_markdown, unpaired_markdown
 
 
 def _abs(path: str) -> pathlib.Path:
@@ -122,6 +128,40 @@ def format_comparison(world: str, name_a: str, name_b: str, r: dict) -> str:
     return "\n".join(lines)
 
 
+def format_unpaired(world: str, name_a: str, name_b: str, r: dict) -> str:
+    """A readable block for one world of an unpaired comparison."""
+    pct = int(round(100 * r["confidence"]))
+    w = max(len(name_a), len(name_b), 3)
+    lines = [f"{world}: {r['a']['episodes']} and {r['b']['episodes']} episodes (unpaired)",
+             f"  {'run':{w}s}  {'success (' + str(pct) + '% CI)':22s}  {'collision (' + str(pct) + '% CI)':22s}  timeout"]
+    for name, c in ((name_a, r["a"]), (name_b, r["b"])):
+        lines.append(f"  {name:{w}s}  {_rate(c, 'success'):22s}  {_rate(c, 'collision'):22s}  {c['timeout']}")
+    lines.append(f"  two-proportion p: success {r['success_p_value']:.3f}, collision {r['collision_p_value']:.3f}")
+    p = r["path"]
+    if p["ratio"] is not None:
+        ci = p["ratio_ci"]
+        ci_txt = f" ({pct}% bootstrap CI {ci[0]:+.1%} .. {ci[1]:+.1%})" if ci else ""
+        lines.append(f"  mean path of successes: a {p['mean_a_m']:.2f} m, b {p['mean_b_m']:.2f} m, "
+                     f"b/a {p['ratio']:+.1%}{ci_txt}")
+    return "\n".join(lines)
+
+
+def _unpaired(raw, pa, pb, runs_a, runs_b, worlds) -> dict:
+    res, blocks = {}, []
+    for w in worlds:
+        res[w] = compare_unpaired(runs_a[w], runs_b[w], confidence=float(raw["confidence"]),
+                                  n_boot=int(raw["bootstrap"]), seed=int(raw["seed"]))
+        blocks.append(format_unpaired(w, f"a={pa.name}", f"b={pb.name}", res[w]))
+    out = _abs(raw["out"]) if raw["out"] else pathlib.Path(HydraConfig.get().runtime.output_dir) / "compare.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"a": str(pa), "b": str(pb), "paired": False, "worlds": res}, indent=1))
+    names = (raw.get("name_a") or pa.stem, raw.get("name_b") or pb.stem)
+    out.with_suffix(".md").write_text(unpaired_markdown(res, *names))
+    print("\n\n".join(blocks))
+    print(f"wrote {out}, {out.with_suffix('.md')}")
+    return res
+
+
 @hydra.main(version_base=None, config_path="../configs", config_name="compare_runs")
 @cli.user_errors
 def main(cfg: DictConfig) -> dict:
@@ -131,6 +171,8 @@ def main(cfg: DictConfig) -> dict:
     worlds = [w for w in runs_a if w in runs_b]
     if not worlds:
         raise ValueError(f"no world in common: {sorted(runs_a)} vs {sorted(runs_b)}")
+    if not raw.get("paired", True):
+        return _unpaired(raw, pa, pb, runs_a, runs_b, worlds)
     res = {}
     blocks = []
     for w in worlds:

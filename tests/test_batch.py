@@ -48,7 +48,7 @@ def test_run_batch_sharded_over_two_devices_equals_one_device(tmp_path):
     assert report["timing"]["devices"] == 2 and report["settings"]["simulator"] == "mjx"
     eps = report["episodes"]
     assert [e["seed"] for e in eps] == [0, 1, 2]
-    assert all(set(e) == _IRSIM_KEYS for e in eps)
+    assert all(set(e) == _IRSIM_KEYS | {"rvo_overflow_steps"} for e in eps)
     assert report["summary"]["episodes"] == 3
     # the small world is static with a fixed start: every seed is the same episode, and the
     # neupan planner drives it as in IR-SIM (tests/test_irsim.py: 7.9-9.0 m, clear of obstacles)

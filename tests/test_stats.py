@@ -169,3 +169,41 @@ def test_compare_runs_reads_a_sweep_directory(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(FileNotFoundError, match="no run_irsim.py results"):
         mod.load_runs(tmp_path / "empty", None)
+
+
+@pytest.mark.parametrize("k1, n1, k2, n2", [(164, 200, 150, 200), (91, 100, 180, 200), (3, 40, 9, 50)])
+def test_two_proportion_p_matches_the_uncorrected_chi_square(k1, n1, k2, n2):
+    from mfneupan_jax.sim.stats import two_proportion_p
+
+    table = np.array([[k1, n1 - k1], [k2, n2 - k2]])
+    ref = sps.chi2_contingency(table, correction=False).pvalue  # chi2 = z^2 of the pooled test
+    assert two_proportion_p(k1, n1, k2, n2) == pytest.approx(ref, rel=1e-9)
+    assert two_proportion_p(0, 10, 0, 20) == 1.0
+
+
+def test_compare_unpaired_counts_each_run_and_the_mean_path(tmp_path):
+    from mfneupan_jax.sim.stats import compare_unpaired
+
+    def eps(n_ok, n_coll, n, path, seed0=0):
+        return [{"seed": seed0 + i, "success": i < n_ok, "collision": n_ok <= i < n_ok + n_coll,
+                 "path_length_m": path + 0.1 * i} for i in range(n)]
+
+    a, b = eps(80, 15, 100, 50.0), eps(170, 20, 200, 55.0, seed0=1000)  # no shared seed needed
+    r = compare_unpaired(a, b, n_boot=500)
+    assert (r["a"]["success"], r["a"]["collision"], r["a"]["timeout"]) == (80, 15, 5)
+    assert (r["b"]["success"], r["b"]["collision"], r["b"]["timeout"]) == (170, 20, 10)
+    mean_a, mean_b = 50.0 + 0.1 * 79 / 2, 55.0 + 0.1 * 169 / 2
+    assert r["path"]["ratio"] == pytest.approx(mean_b / mean_a - 1)
+    lo, hi = r["path"]["ratio_ci"]
+    assert lo < r["path"]["ratio"] < hi
+    assert r["paired"] is False and 0 < r["success_p_value"] < 1
+    # the entry point with paired=false
+    for name, e in (("a", a), ("b", b)):
+        (tmp_path / f"{name}.json").write_text(json.dumps({"episodes": e, "settings": {"world": "w.yaml"}}))
+    res = subprocess.run([sys.executable, str(ROOT / "eval" / "compare_runs.py"), f"a={tmp_path}/a.json",
+                          f"b={tmp_path}/b.json", "paired=false", f"out={tmp_path}/c.json", "bootstrap=100",
+                          f"hydra.run.dir={tmp_path}/h"], capture_output=True, text=True, cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "two-proportion p" in res.stdout
+    assert json.loads((tmp_path / "c.json").read_text())["paired"] is False
+    assert "| w |" in (tmp_path / "c.md").read_text()

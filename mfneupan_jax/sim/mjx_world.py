@@ -102,6 +102,7 @@ class EpisodeBatch(NamedTuple):
     vel_n: jax.Array
     vel_sq_moving: jax.Array
     vel_n_moving: jax.Array
+    rvo_overflow: jax.Array  # int, mover-steps with more RVO neighbours than the spec's max
     poses: jax.Array  # (S + 1, 3) the robot's poses (with record_trajectory; else (1, 3))
 
 
@@ -255,7 +256,7 @@ def make_batch_runner(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: n
             final_distance=jnp.linalg.norm(c["pose"][:2] - end), controller_arrived=c["arrived"],
             stopped_steps=c["stopped"], stall_break_steps=c["breaks"], vel_sq=c["vel_sq"],
             vel_n=c["vel_n"], vel_sq_moving=c["vel_sq_mv"], vel_n_moving=c["vel_n_mv"],
-            poses=c["poses"],
+            rvo_overflow=c["obs"].overflow, poses=c["poses"],
         )
 
     return jax.jit(jax.vmap(episode))
@@ -295,6 +296,8 @@ def episode_dicts(batch: EpisodeBatch, seeds, arrive_threshold: float, route_len
             "velocity_rmse_mps": math.sqrt(float(b.vel_sq[i]) / vn) if vn else None,
             "velocity_rmse_moving_mps": math.sqrt(float(b.vel_sq_moving[i]) / vnm) if vnm else None,
             "id_switches": None,
+            # MJX only: mover-steps whose RVO left out neighbours in range (WorldSpec.max_neighbours)
+            "rvo_overflow_steps": int(b.rvo_overflow[i]),
         }
         if record_trajectory:
             n = int(b.steps[i]) + 1

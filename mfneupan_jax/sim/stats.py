@@ -25,7 +25,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["outcome", "wilson_interval", "mcnemar_exact", "compare_episodes", "comparison_markdown"]
+__all__ = ["outcome", "wilson_interval", "mcnemar_exact", "compare_episodes", "comparison_markdown",
+           "two_proportion_p", "compare_unpaired", "unpaired_markdown"]
 
 
 def wilson_interval(k: int, n: int, confidence: float = 0.95) -> tuple[float, float] | None:
@@ -163,6 +164,92 @@ def compare_episodes(
         "per_seed": [(s, outcome(A[s]), outcome(B[s]), float(A[s]["path_length_m"]),
                       float(B[s]["path_length_m"])) for s in seeds],
     }
+
+
+def two_proportion_p(k1: int, n1: int, k2: int, n2: int) -> float:
+    """Two-sided p-value of the pooled two-proportion z-test of ``k1 / n1`` against ``k2 / n2``
+    (1.0 when the pooled rate is 0 or 1: nothing to tell apart)."""
+    if min(n1, n2) < 1:
+        raise ValueError("two_proportion_p needs n1, n2 >= 1")
+    pool = (k1 + k2) / (n1 + n2)
+    var = pool * (1 - pool) * (1 / n1 + 1 / n2)
+    if var <= 0:
+        return 1.0
+    z = abs(k1 / n1 - k2 / n2) / math.sqrt(var)
+    return float(math.erfc(z / math.sqrt(2)))
+
+
+def compare_unpaired(
+    a: Sequence[Mapping[str, Any]],
+    b: Sequence[Mapping[str, Any]],
+    confidence: float = 0.95,
+    n_boot: int = 2000,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Comparison of two runs as samples, not seed by seed (two simulators draw different
+    scenes from the same seed): success / collision / timeout of every episode of each with
+    Wilson intervals, two-proportion p-values of the success and collision rates, and the mean
+    path length of the successes, ``b / a - 1`` with a bootstrap interval (each run resampled on
+    its own). Same keys as :func:`compare_episodes` where they mean the same (``a``, ``b``,
+    ``success_p_value``, ``collision_p_value``, ``path``), with ``paired: False``."""
+    def counts(E):
+        n = len(E)
+        if n == 0:
+            raise ValueError("compare_unpaired: a run without episodes")
+        k_s = sum(bool(e["success"]) for e in E)
+        k_c = sum(bool(e["collision"]) for e in E)
+        return {"episodes": n, "success": k_s, "collision": k_c,
+                "timeout": sum(outcome(e) == "timeout" for e in E),
+                "success_rate_ci": wilson_interval(k_s, n, confidence),
+                "collision_rate_ci": wilson_interval(k_c, n, confidence)}
+
+    ca, cb = counts(a), counts(b)
+    pa = np.asarray([float(e["path_length_m"]) for e in a if e["success"]])
+    pb = np.asarray([float(e["path_length_m"]) for e in b if e["success"]])
+    path: dict[str, Any] = {"successes_a": int(pa.size), "successes_b": int(pb.size),
+                            "mean_a_m": float(pa.mean()) if pa.size else None,
+                            "mean_b_m": float(pb.mean()) if pb.size else None,
+                            "ratio": None, "ratio_ci": None}
+    if pa.size and pb.size:
+        path["ratio"] = float(pb.mean() / pa.mean() - 1.0)
+        if n_boot > 0 and min(pa.size, pb.size) > 1:
+            rng = np.random.default_rng(seed)
+            ma = pa[rng.integers(0, pa.size, (int(n_boot), pa.size))].mean(1)
+            mb = pb[rng.integers(0, pb.size, (int(n_boot), pb.size))].mean(1)
+            lo, hi = np.quantile(mb / ma - 1.0, [(1 - confidence) / 2, (1 + confidence) / 2])
+            path["ratio_ci"] = (float(lo), float(hi))
+    return {
+        "paired": False,
+        "confidence": confidence,
+        "a": ca,
+        "b": cb,
+        "success_p_value": two_proportion_p(ca["success"], ca["episodes"], cb["success"], cb["episodes"]),
+        "collision_p_value": two_proportion_p(ca["collision"], ca["episodes"], cb["collision"],
+                                              cb["episodes"]),
+        "path": path,
+    }
+
+
+def unpaired_markdown(results: Mapping[str, Mapping[str, Any]], name_a: str, name_b: str) -> str:
+    """A Markdown table of :func:`compare_unpaired` results, one row per world."""
+    rows, pct = [], 95
+    for world, r in results.items():
+        pct = int(round(100 * r["confidence"]))
+
+        def cell(c):
+            s, k = c["success_rate_ci"], c["collision_rate_ci"]
+            return (f"{c['success']}/{c['collision']}/{c['timeout']} of {c['episodes']} "
+                    f"(success {s[0]:.2f}-{s[1]:.2f}, collision {k[0]:.2f}-{k[1]:.2f})")
+
+        p = r["path"]
+        path = "-" if p["ratio"] is None else f"{p['ratio']:+.1%}" + (
+            f" ({p['ratio_ci'][0]:+.1%} .. {p['ratio_ci'][1]:+.1%})" if p["ratio_ci"] else "")
+        rows.append(f"| {world} | {cell(r['a'])} | {cell(r['b'])} | {r['success_p_value']:.3g} | "
+                    f"{r['collision_p_value']:.3g} | {path} |")
+    head = (f"| world | {name_a}: success/collision/timeout ({pct} % CI) | {name_b}: the same | "
+            f"p (success, two-proportion) | p (collision) | mean path of successes {name_b} / "
+            f"{name_a} - 1 ({pct} % bootstrap CI) |")
+    return "\n".join([head, "|---|---|---|---|---|---|", *rows]) + "\n"
 
 
 def comparison_markdown(results: Mapping[str, Mapping[str, Any]], name_a: str, name_b: str) -> str:

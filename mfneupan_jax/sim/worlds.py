@@ -38,7 +38,8 @@ vertices lie on a circle in angle order (convex).
 Movers (RVO, the reciprocal velocity obstacle)
 ----------------------------------------------
 Each mover ``a`` with neighbours ``m`` (every other object, the robot included, whose centre lies
-within ``neighbor_threshold`` of ``a``; radii are each shape's bounding radius + 0.1 m) picks its
+within ``neighbor_threshold`` of ``a``, the nearest ``max_neighbours`` of them; radii are each
+shape's bounding radius + 0.1 m) picks its
 velocity from a grid of step 0.05 m/s within ``acce`` of its current one (clipped to
 ``|v_x| <= vxmax``, ``|v_y| <= vymax``). The RVO of ``m`` is the cone with apex
 ``(v_a + v_m) / 2`` around the direction from ``a`` to ``m``, of half-angle
@@ -139,6 +140,7 @@ class WorldSpec:
     max_vertices: int
     source: str = ""
     circle_segments: int = 0  # 0: exact circles; k > 0: k-gons (IR-SIM's shapely circles: 64)
+    max_neighbours: int = 6  # RVO neighbours per mover (the nearest within its threshold)
 
     @property
     def num_obstacles(self) -> int:
@@ -173,6 +175,7 @@ class ObstacleState(NamedTuple):
     goal: jax.Array  # (n, 2)
     stopped: jax.Array  # (n,) bool
     key: jax.Array
+    overflow: jax.Array  # int: mover-steps with more RVO neighbours in range than max_neighbours
 
 
 # ---------------------------------------------------------------------------------------------
@@ -225,14 +228,19 @@ def _robot_vertices(shape: dict) -> tuple:
     raise ValueError(f"robot shape {name!r}: rectangle or polygon with vertices")
 
 
-def spec_from_dict(doc: dict, source: str = "", circle_segments: int = 0) -> WorldSpec:
+def spec_from_dict(doc: dict, source: str = "", circle_segments: int = 0,
+                   max_neighbours: int = 6) -> WorldSpec:
     """:class:`WorldSpec` of a parsed world YAML (see the module docstring).
 
     ``circle_segments``: 0 casts the lidar against exact circles; ``k >= 3`` draws each circle
     as the ``k``-gon inscribed in it with a vertex at angle 0, as IR-SIM's shapely geometry does
     (``Point.buffer``: ``k = 64``), for step-for-step comparisons with IR-SIM (a 1.5 m circle's
-    64-gon lies up to 1.8 mm inside it).
+    64-gon lies up to 1.8 mm inside it). ``max_neighbours``: each mover's RVO sees its nearest
+    neighbours in range, at most this many (IR-SIM: all in range; the mover-steps with more are
+    counted, ``ObstacleState.overflow``).
     """
+    if int(max_neighbours) < 1:
+        raise ValueError(f"max_neighbours must be >= 1, got {max_neighbours}")
     circle_segments = int(circle_segments)
     if circle_segments < 0 or 0 < circle_segments < 3:
         raise ValueError(f"circle_segments must be 0 (exact) or >= 3, got {circle_segments}")
@@ -318,7 +326,7 @@ def spec_from_dict(doc: dict, source: str = "", circle_segments: int = 0) -> Wor
         robot_start=_pose3(rob.get("state", [0, 0, 0]), f"{source}: robot state"),
         robot_goal=None if goal is None else _pose3(goal, f"{source}: robot goal"),
         lidar=lid, objects=tuple(objects), max_vertices=V, source=source,
-        circle_segments=circle_segments,
+        circle_segments=circle_segments, max_neighbours=int(max_neighbours),
     )
 
 
@@ -330,14 +338,14 @@ def _freeze(v):
     return v
 
 
-def load_world(path: str | os.PathLike, circle_segments: int = 0) -> WorldSpec:
+def load_world(path: str | os.PathLike, circle_segments: int = 0, max_neighbours: int = 6) -> WorldSpec:
     """Parses an IR-SIM world YAML (``ValueError`` for what this simulator cannot represent);
-    ``circle_segments`` as :func:`spec_from_dict`."""
+    ``circle_segments`` and ``max_neighbours`` as :func:`spec_from_dict`."""
     p = Path(path)
     doc = yaml.safe_load(p.read_text())
     if not isinstance(doc, dict):
         raise ValueError(f"{p}: not an IR-SIM world YAML")
-    return spec_from_dict(doc, str(p), circle_segments)
+    return spec_from_dict(doc, str(p), circle_segments, max_neighbours)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -610,7 +618,8 @@ def _spec_arrays(spec: WorldSpec):
 def init_obstacles(scene: Scene) -> ObstacleState:
     n = scene.pose.shape[0]
     return ObstacleState(pose=scene.pose, vel=jnp.zeros((n, 2), scene.pose.dtype), goal=scene.goal,
-                         stopped=jnp.zeros((n,), bool), key=scene.key)
+                         stopped=jnp.zeros((n,), bool), key=scene.key,
+                         overflow=jnp.zeros((), jnp.int32))
 
 
 def _axis_grid(cur, vmax, acce, K: int):
@@ -693,15 +702,20 @@ def step_obstacles(spec: WorldSpec, scene: Scene, state: ObstacleState, robot_po
     K = int(math.ceil(2 * max(o.acce for o in spec.objects) / _GRID_STEP)) + 1
     idx = jnp.arange(n + 1)
 
+    k_nb = min(spec.max_neighbours, n)
+
     def choose(i):
         others = idx != i
-        near = jnp.sum((all_p - state.pose[i, None, :2]) ** 2, -1) < arr["thresh"][i] ** 2
-        ok = others & near
-        v_rvo = _rvo_velocity(state.pose[i, :2], state.vel[i], rad[i], v_des[i], all_p, all_v, all_r,
-                              ok, arr["vmax"][i], arr["acce"][i], arr["factor"][i], K)
-        return jnp.where(arr["rvo"][i], v_rvo, v_des[i]), ok.any()
+        d2 = jnp.sum((all_p - state.pose[i, None, :2]) ** 2, -1)
+        ok = others & (d2 < arr["thresh"][i] ** 2)
+        _, sel = jax.lax.top_k(jnp.where(ok, -d2, -jnp.inf), k_nb)  # the nearest in range
+        v_rvo = _rvo_velocity(state.pose[i, :2], state.vel[i], rad[i], v_des[i], all_p[sel],
+                              all_v[sel], all_r[sel], ok[sel], arr["vmax"][i], arr["acce"][i],
+                              arr["factor"][i], K)
+        over = arr["rvo"][i] & (jnp.sum(ok) > k_nb)
+        return jnp.where(arr["rvo"][i], v_rvo, v_des[i]), ok.any(), over
 
-    v_world, has_nb = jax.vmap(choose)(jnp.arange(n))
+    v_world, has_nb, over = jax.vmap(choose)(jnp.arange(n))
     th = state.pose[:, 2]
     # omni: body-frame clip, the heading is kept
     c, s = jnp.cos(th), jnp.sin(th)
@@ -729,7 +743,8 @@ def step_obstacles(spec: WorldSpec, scene: Scene, state: ObstacleState, robot_po
         touch = (pair <= 0) & ~jnp.eye(n, dtype=bool)
         r_clear = robot_clearance(spec, robot_pose, shp, scene.radius)
         stopped = stopped | touch.any(-1) | (r_clear <= 0)
-    return ObstacleState(pose=pose, vel=vel, goal=goal, stopped=stopped, key=key)
+    return ObstacleState(pose=pose, vel=vel, goal=goal, stopped=stopped, key=key,
+                         overflow=state.overflow + jnp.sum(over).astype(jnp.int32))
 
 
 def obstacle_arrays(scene: Scene, state: ObstacleState) -> tuple:
