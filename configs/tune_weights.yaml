@@ -45,6 +45,8 @@ tune:                      # mfneupan_jax.tuning.TuneConfig
   truncation: 10           # pathwise: steps between gradient cuts (0: none)
 planner_velocities: null   # true: the planner (mfneupan: perception) gets each lidar point's true
                            # obstacle velocity; null: true for neupan*, *_gtvel, false for mfneupan
+devices: null              # local devices the rollouts are sharded over (null: as many as divide
+                           # tune.batch; a CPU host has one per core, see train/tune_weights.py)
 out_dir: ${hydra:runtime.output_dir}   # tune_weights.json / .csv / .png, tuned_weights.yaml
 progress_bar: true
 plot: true

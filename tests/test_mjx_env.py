@@ -310,7 +310,9 @@ def test_scene_config_validates():
 
 
 def test_tune_weights_entry_point_writes_results(tmp_path):
-    env = dict(os.environ, WANDB_MODE="disabled")
+    """Two iterations on two forced host devices (the rollouts sharded over them)."""
+    env = dict(os.environ, WANDB_MODE="disabled", XLA_FLAGS="--xla_force_host_platform_device_count=2 "
+               "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
     cmd = [sys.executable, str(ROOT / "train" / "tune_weights.py"), "tune.iterations=2", "tune.pairs=1",
            "tune.batch=2", "tune.eval_batch=2", "scene.steps=8", "scene.num_obstacles=2",
            "progress_bar=false", f"hydra.run.dir={tmp_path}"]
@@ -327,6 +329,7 @@ def test_tune_weights_entry_point_writes_results(tmp_path):
     assert "held-out scenes" in res.stdout
     assert out["settings"]["planner_velocities"] is True  # single frame: true velocities by default
     assert out["settings"]["multiframe_perception"] is False
+    assert out["settings"]["devices"] == 2
     # (unknown weight names: test_tune_config_and_log_weights_validate)
 
 

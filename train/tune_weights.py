@@ -25,9 +25,14 @@ from __future__ import annotations
 
 import os
 
-# One XLA/BLAS thread: set before jax/numpy are imported (see STACK_NOTES).
+# One XLA/BLAS thread per device, set before jax/numpy are imported (see STACK_NOTES); on a CPU
+# host one XLA device per core, so the rollouts are sharded over every core (an explicit
+# XLA_FLAGS wins; MFNEUPAN_SHARD_DEVICES=1 keeps one device).
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+if "XLA_FLAGS" not in os.environ:
+    _n = int(os.environ.get("MFNEUPAN_SHARD_DEVICES", "0")) or len(os.sched_getaffinity(0))
+    os.environ["XLA_FLAGS"] = (f"--xla_force_host_platform_device_count={_n} "
+                               "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
 
 import csv  # noqa: E402
 import json  # noqa: E402
@@ -46,6 +51,8 @@ from hydra.utils import get_original_cwd  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
+
 from mfneupan_jax import cli  # noqa: E402
 from mfneupan_jax.config import from_dict, to_dict  # noqa: E402
 from mfneupan_jax.multiframe import MfNeuPAN  # noqa: E402
@@ -61,6 +68,21 @@ from mfneupan_jax.tuning import (  # noqa: E402
 )
 
 log = logging.getLogger(__name__)
+
+
+def _devices(requested, chunk: int, batch: int) -> list:
+    """The local devices the rollouts are sharded over: ``requested`` of them (``None``: as many
+    as divide both the rollout chunk and the batch of scenes, at most all)."""
+    local = jax.local_devices()
+    if requested is not None:
+        n = int(requested)
+        if not 1 <= n <= len(local):
+            raise ValueError(f"devices={n}: this host has {len(local)} local device(s)")
+        if chunk % n or batch % n:
+            raise ValueError(f"devices={n} must divide tune.batch={batch} (and the chunk of {chunk} rollouts)")
+        return local[:n]
+    n = max(k for k in range(1, len(local) + 1) if chunk % k == 0 and batch % k == 0)
+    return local[:n]
 
 
 def _summary(metrics: dict, losses) -> dict:
@@ -144,7 +166,11 @@ def main(cfg: DictConfig) -> dict:
     # smoothed estimate runs its 2n + 1 weight sets on the batch's scenes as one chunk; the
     # held-out scenes go through the same program in chunks (the last one padded).
     chunk = (2 * tune.pairs + 1) * tune.batch
-    flat_losses = jax.jit(jax.vmap(episode))
+    devices = _devices(raw.get("devices"), chunk, tune.batch)
+    sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
+    shard = lambda tree: jax.device_put(tree, sharding)  # noqa: E731  the leading (batch) axis
+    _flat_losses = jax.jit(jax.vmap(episode))
+    flat_losses = lambda thetas, scenes: _flat_losses(shard(thetas), shard(scenes))  # noqa: E731
 
     tile = lambda tree, k: jax.tree.map(lambda a: jnp.concatenate([a] * k, 0), tree)  # noqa: E731
 
@@ -195,7 +221,7 @@ def main(cfg: DictConfig) -> dict:
     for it in bar:
         k_scene, k_eps = jax.random.split(jax.random.fold_in(key, it))
         scenes = mjx_env.random_scenes(k_scene, scene_cfg, tune.batch, robot)
-        est = estimate(theta, scenes, k_eps)
+        est = estimate(theta, shard(scenes) if tune.gradient == "pathwise" else scenes, k_eps)
         if not bool(jnp.all(jnp.isfinite(est.grad))):
             raise FloatingPointError(f"iteration {it}: non-finite gradient estimate {est.grad}")
         row = {"iteration": it, "loss": float(est.loss),
@@ -222,7 +248,7 @@ def main(cfg: DictConfig) -> dict:
     result = {
         "settings": {"planner": planner_raw, "scene": to_dict(scene_cfg), "loss": to_dict(loss_cfg),
                      "tune": to_dict(tune), "planner_velocities": velocities,
-                     "multiframe_perception": multi},
+                     "multiframe_perception": multi, "devices": len(devices)},
         "initial_weights": initial,
         "tuned_weights": tuned,
         "held_out_before": before,
