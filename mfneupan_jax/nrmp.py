@@ -56,7 +56,9 @@ Method
    ``lax.cond``: unbatched a real branch, under vmap a select; ``stats.iterations`` counts the
    ADMM iterations run). Otherwise ADMM continues; after the last stage the ADMM iterate is
    returned. Gradients flow through the accepted KKT solve (the exact derivative of the QP
-   solution for its active set) or through the unrolled iterations.
+   solution for its active set) or through the unrolled iterations; with the ``while`` stage
+   loop, by implicit differentiation of the returned point's KKT system (a custom JVP, formed
+   only when differentiating).
 
 Warm start: :class:`NRMPWarm` holds the unscaled ``(x, z, y)`` and the ``rho`` multiplier of a
 previous solve; :func:`solve` rescales it for the new problem.
@@ -65,6 +67,7 @@ previous solve; :func:`solve` rescales it for the new problem.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import jax
@@ -123,7 +126,9 @@ class NRMPConfig:
         real branch, but under ``vmap`` a select, so every element pays all ``stages``; it is
         reverse-differentiable. ``"while"``: a ``lax.while_loop`` that stops at the exit --
         under ``vmap`` once every element of the batch has exited (a warm-started batch after
-        one stage); the same iterates, forward mode only (``jax.grad`` raises).
+        one stage); the same iterates. Its gradients are the implicit derivative of the returned
+        point's KKT system for its active set (:func:`solve`), for an accepted polished point the
+        scan's gradient.
     """
 
     horizon: int = 10
@@ -528,16 +533,27 @@ def _polish(cfg: NRMPConfig, P, q, A, lo, hi, c, b, up, low, act_h, n_box):
         valid = valid & fixed[-1]
     return x, nu, valid
 
-def solve(
-    cfg: NRMPConfig, weights: NRMPWeights, problem: NRMPProblem, warm: NRMPWarm | None = None
-) -> NRMPSolution:
-    """Solves one NRMP instance: at most ``cfg.iterations`` ADMM iterations (jit with cfg static)."""
+class _ScaledQP(NamedTuple):
+    qp: _QP
+    D: jax.Array
+    E: jax.Array
+    cs: jax.Array
+    P: jax.Array
+    q: jax.Array
+    A: jax.Array
+    lo: jax.Array
+    hi: jax.Array
+    c: jax.Array
+    b: jax.Array
+    is_hinge: jax.Array
+    rho_rows: jax.Array
+
+
+def _scaled_qp(cfg: NRMPConfig, weights: NRMPWeights, problem: NRMPProblem) -> _ScaledQP:
+    """The QP of ``(weights, problem)`` and its Ruiz-equilibrated form (the scaling a constant)."""
     T = cfg.horizon
     n_box, n_h = _num_rows(cfg)
     dtype = problem.s0.dtype
-    if warm is None:
-        warm = init_warm(cfg, problem)
-
     qp = _build_qp(cfg, weights, problem)
     if cfg.scaling_iters > 0:
         D, E, cs = jax.tree.map(lax.stop_gradient, _ruiz(cfg, qp))
@@ -545,17 +561,113 @@ def solve(
         D = jnp.ones((3 * T,), dtype)
         E = jnp.ones((n_box + n_h,), dtype)
         cs = jnp.ones((), dtype)
-
-    # Scaled problem.
-    P = cs * D[:, None] * qp.P * D[None, :]
-    q = cs * D * qp.q
-    A = E[:, None] * qp.A * D[None, :]
-    At = A.T  # (n, m), the layout in which ``x @ At`` is a fast matvec on CPU
-    lo, hi = E * qp.lo, E * qp.hi
-    c = cs * qp.c / E**2
-    b = E * qp.b
     is_hinge = jnp.asarray(np.arange(n_box + n_h) >= n_box)
-    rho_rows = jnp.where(is_hinge, cfg.rho * cfg.rho_hinge_factor, cfg.rho).astype(dtype)
+    return _ScaledQP(
+        qp=qp, D=D, E=E, cs=cs,
+        P=cs * D[:, None] * qp.P * D[None, :], q=cs * D * qp.q, A=E[:, None] * qp.A * D[None, :],
+        lo=E * qp.lo, hi=E * qp.hi, c=cs * qp.c / E**2, b=E * qp.b, is_hinge=is_hinge,
+        rho_rows=jnp.where(is_hinge, cfg.rho * cfg.rho_hinge_factor, cfg.rho).astype(dtype),
+    )
+
+
+def _polish_iterate(cfg: NRMPConfig, sq: _ScaledQP, x, z, y, rho_scale):
+    """Polishes the scaled iterate ``(x, z, y)``: the KKT point of the active set it suggests
+    (OSQP's rule: ``z + y / rho`` outside the box; hinge rows in their quadratic branch).
+    Returns ``(x, z, y, ok)``, the iterate itself where the polished point is not accepted."""
+    n_box, _ = _num_rows(cfg)
+    rho = sq.rho_rows * rho_scale
+    w_ = lax.stop_gradient(z + y / rho)
+    up0 = (w_ > sq.hi)[:n_box]
+    low0 = (w_ < sq.lo)[:n_box] & ~up0
+    act_h0 = ((w_ + sq.b) < 0.0)[n_box:] & (sq.c[n_box:] > 0.0)
+    x_p, nu_p, ok = _polish(cfg, sq.P, sq.q, sq.A, sq.lo, sq.hi, sq.c, sq.b, up0, low0, act_h0, n_box)
+    ax = sq.A @ x_p
+    y_h = sq.c * jnp.minimum(ax + sq.b, 0.0)
+    z_p = jnp.where(sq.is_hinge, ax, jnp.clip(ax, sq.lo, sq.hi))
+    y_p = jnp.concatenate([nu_p, y_h[n_box:]])
+    pick = lambda a, b: jnp.where(ok, a, b)  # noqa: E731
+    return pick(x_p, x), pick(z_p, z), pick(y_p, y), ok
+
+
+def solve(
+    cfg: NRMPConfig, weights: NRMPWeights, problem: NRMPProblem, warm: NRMPWarm | None = None
+) -> NRMPSolution:
+    """Solves one NRMP instance: at most ``cfg.iterations`` ADMM iterations (jit with cfg static).
+
+    Differentiable in ``weights`` and ``problem``. With ``stage_loop="scan"`` reverse mode runs
+    through the stages (the accepted polished point's KKT solve, or the unrolled iterations).
+    With ``stage_loop="while"`` (whose loop reverse mode cannot differentiate) the stages run on
+    constants and the derivative is the implicit one of the returned point's KKT system for its
+    active set (:func:`_kkt_point`): for an accepted polished point, the exact derivative of the
+    QP's solution; the forward values are the loop's, bit for bit.
+    """
+    if cfg.stage_loop == "while" and cfg.polish_steps > 0 and cfg.early_exit:
+        return _solve_implicit(cfg, weights, problem, warm)
+    return _solve(cfg, weights, problem, warm)
+
+
+def _solve_implicit(cfg, weights, problem, warm):
+    """``stage_loop="while"``: the loop on constants, gradients from the KKT system."""
+    sg = lax.stop_gradient
+    weights = jax.tree.map(lambda a: jnp.asarray(a, problem.s0.dtype), weights)
+    sol = _solve(cfg, sg(weights), sg(problem), None if warm is None else sg(warm))
+    x_u = _kkt_point(cfg, weights, problem, sol.warm)
+    T = cfg.horizon
+    u = x_u[: 2 * T].reshape(T, 2)
+    d = x_u[2 * T:]
+    qp = _build_qp(cfg, weights, problem)
+    s_new = jnp.concatenate([problem.s0[None], qp.S0 + qp.Su @ x_u[: 2 * T]], axis=0)
+    s = sol.s + (s_new - sg(s_new))  # the loop's values, the derivative of the states' map
+    stats = sol.stats._replace(objective=sol.stats.objective + (
+        (obj := objective(cfg, weights, problem, s, u, d)) - sg(obj)))
+    return NRMPSolution(s=s, u=u, d=d, warm=sol.warm, stats=stats)
+
+
+def _repolished_x(cfg: NRMPConfig, weights: NRMPWeights, problem: NRMPProblem, warm: NRMPWarm):
+    """The unscaled KKT point of the active set that the (unscaled) iterate ``warm`` suggests,
+    as a differentiable function of ``weights`` and ``problem``."""
+    sq = _scaled_qp(cfg, weights, problem)
+    sg = lax.stop_gradient
+    x = sg(warm.x) / sq.D
+    z = sq.E * sg(warm.z)
+    y = sq.cs * sg(warm.y) / sq.E
+    x_p, _, _, _ = _polish_iterate(cfg, sq, x, z, y, sg(warm.rho_scale))
+    return sq.D * x_p
+
+
+def _kkt_point(cfg, weights, problem, warm):
+    """``warm.x`` (the loop's solution) with the tangent of :func:`_repolished_x` (custom JVP:
+    the KKT system is only formed when differentiating; reverse mode transposes it)."""
+    return _kkt_point_cj(cfg, weights, problem, warm)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _kkt_point_cj(cfg, weights, problem, warm):
+    return warm.x
+
+
+@_kkt_point_cj.defjvp
+def _kkt_point_jvp(cfg, primals, tangents):
+    weights, problem, warm = primals
+    dw, dp, _ = tangents
+    _, dx = jax.jvp(lambda w, p: _repolished_x(cfg, w, p, warm), (weights, problem), (dw, dp))
+    return warm.x, dx
+
+
+def _solve(
+    cfg: NRMPConfig, weights: NRMPWeights, problem: NRMPProblem, warm: NRMPWarm | None = None
+) -> NRMPSolution:
+    T = cfg.horizon
+    n_box, n_h = _num_rows(cfg)
+    dtype = problem.s0.dtype
+    if warm is None:
+        warm = init_warm(cfg, problem)
+
+    sq = _scaled_qp(cfg, weights, problem)
+    qp, D, E, cs = sq.qp, sq.D, sq.E, sq.cs
+    P, q, A, lo, hi, c, b = sq.P, sq.q, sq.A, sq.lo, sq.hi, sq.c, sq.b
+    At = A.T  # (n, m), the layout in which ``x @ At`` is a fast matvec on CPU
+    is_hinge, rho_rows = sq.is_hinge, sq.rho_rows
     sigma = jnp.asarray(cfg.sigma, dtype)
     alpha = jnp.asarray(cfg.alpha, dtype)
     n = 3 * T
@@ -611,19 +723,7 @@ def solve(
         return x, z, y, rho_scale
 
     def polish(x, z, y, rho_scale):
-        # Active-set guess from the ADMM iterate (OSQP's rule: z + y/rho outside the box).
-        rho = rho_rows * rho_scale
-        w_ = lax.stop_gradient(z + y / rho)
-        up0 = (w_ > hi)[:n_box]
-        low0 = (w_ < lo)[:n_box] & ~up0
-        act_h0 = ((w_ + b) < 0.0)[n_box:] & (c[n_box:] > 0.0)
-        x_p, nu_p, ok = _polish(cfg, P, q, A, lo, hi, c, b, up0, low0, act_h0, n_box)
-        ax = A @ x_p
-        y_h = c * jnp.minimum(ax + b, 0.0)
-        z_p = jnp.where(is_hinge, ax, jnp.clip(ax, lo, hi))
-        y_p = jnp.concatenate([nu_p, y_h[n_box:]])
-        pick = lambda a, b: jnp.where(ok, a, b)  # noqa: E731
-        return pick(x_p, x), pick(z_p, z), pick(y_p, y), ok
+        return _polish_iterate(cfg, sq, x, z, y, rho_scale)
 
     def stage(carry, stage_idx):
         x, z, y, rho_scale, done, used = carry

@@ -125,9 +125,9 @@ class PlannerConfig:
       iter_num: PAN iterations (static).
       iter_threshold: early stop when the nominal moves less than this (see module docstring).
       pan_early_exit: ``True`` (default): the PAN loop is a ``lax.while_loop`` that skips the
-        iterations left after the early stop, and NRMP's stages a ``lax.while_loop`` too
-        (``NRMPConfig.stage_loop``; under ``vmap`` both stop once the whole batch has); ``False``:
-        a fixed ``iter_num``-step loop whose
+        iterations left after the early stop (under ``vmap``: once the whole batch has; NRMP's
+        stages are a ``lax.while_loop`` either way, differentiated implicitly, see
+        ``NRMPConfig.stage_loop``); ``False``: a fixed ``iter_num``-step loop whose
         stopped iterations are masked out (the same result, always the full cost), which
         reverse-mode differentiation needs (:mod:`mfneupan_jax.sim.mjx_env` tunes through it).
       arrive_threshold: arrival distance to the route end (m).
@@ -309,9 +309,9 @@ class PlannerConfig:
             u_min=(-float(self.max_reverse_speed), -float(self.max_speed[1])),
             u_max=(self.speed_limit, float(self.max_speed[1])),
             a_max=(float(self.max_accel[0]), float(self.max_accel[1])),
-            # With the PAN while loop (not reverse-differentiable anyway) the NRMP stages stop at
-            # the exit under vmap too; the differentiable fixed loop keeps the scan.
-            stage_loop="while" if self.pan_early_exit else "scan",
+            # The NRMP stages stop at the exit (under vmap: once the batch has), and reverse mode
+            # differentiates the accepted KKT point implicitly (nrmp.solve)
+            stage_loop="while",
             **{
                 name: getattr(self, "nrmp_" + name)
                 for name in _NRMP_SOLVER_OPTIONS
