@@ -12,7 +12,8 @@ world: random_dynamic  # an IR-SIM YAML path, or a shipped world in configs/worl
 route: null            # YAML with ipath.waypoints (reference_planner.yaml format); null: start -> the world's goal
 episodes: 8
 seed_start: 0          # seeds seed_start .. seed_start + episodes - 1 (each seed: jax.random.PRNGKey(seed))
-batch: 32              # episodes per chunk (one compiled program; the last chunk is padded)
+batch: 32              # episodes side by side (slots; an ended episode's slot takes the next seed)
+chunk: 128             # episodes per compiled call (equal chunks; one progress-bar step each)
 max_steps: 1000        # steps before an episode is a timeout
 arrive_threshold: 0.1  # success radius around the route end (m), as run_irsim.yaml
 devices: null          # shard each chunk over this many local devices (null: all; a CPU host

@@ -9,8 +9,9 @@ The same world YAMLs, planner configs, episode rules and per-episode JSON keys a
 ``eval/run_irsim.py`` (:mod:`mfneupan_jax.sim.mjx_world`): writes a JSON
 {"episodes", "summary", "settings"}, a CSV and a PNG beside it, and prints a table;
 ``eval/compare_runs.py`` compares it with an IR-SIM run (as distributions: a seed draws a
-different scene in each simulator). Episodes run ``batch`` at a time in one compiled program,
-sharded over the local devices; on a CPU host the process gets one XLA device per core
+different scene in each simulator). Episodes run ``batch`` at a time (a slot whose episode ends
+takes the next seed), about ``chunk`` per compiled call (one progress-bar update each), the
+slots sharded over the local devices; on a CPU host the process gets one XLA device per core
 (``--xla_force_host_platform_device_count``, set below before jax is imported; set
 ``MFNEUPAN_SHARD_DEVICES=1`` to keep one). Relative paths are resolved against the directory you
 launched from.
@@ -29,6 +30,7 @@ if "XLA_FLAGS" not in os.environ:
 import csv  # noqa: E402
 import json  # noqa: E402
 import logging  # noqa: E402
+import math  # noqa: E402
 import pathlib  # noqa: E402
 import platform  # noqa: E402
 import time  # noqa: E402
@@ -53,8 +55,9 @@ def _abs(path: str) -> pathlib.Path:
 
 def run(world, route, name: str, planner_cfg: dict, robot_cfg: dict, seeds: list[int], batch: int,
         max_steps: int, arrive_threshold: float, devices: int | None = None,
-        record_trajectory: bool = False, progress_bar: bool = True) -> dict:
-    """Runs ``seeds`` in chunks of ``batch`` -> ``{"episodes", "summary", "timing"}``."""
+        record_trajectory: bool = False, progress_bar: bool = True, chunk: int = 128) -> dict:
+    """Runs ``seeds`` through ``batch`` slots, about ``chunk`` episodes per compiled call
+    -> ``{"episodes", "summary", "timing"}``."""
     import jax  # noqa: PLC0415
     import jax.numpy as jnp  # noqa: PLC0415
     import numpy as np  # noqa: PLC0415
@@ -67,19 +70,23 @@ def run(world, route, name: str, planner_cfg: dict, robot_cfg: dict, seeds: list
     goal = None if spec.robot_goal is None else np.asarray(spec.robot_goal, np.float64)
     full = sim.build_route(np.asarray(spec.robot_start, np.float64), goal, route)
     bp = mjx_world.batch_planner(name, planner_cfg, robot_cfg)
-    runner = mjx_world.make_batch_runner(spec, bp, full.waypoints, full.curve_style, full.min_radius,
-                                         max_steps, arrive_threshold, record_trajectory)
     devs = jax.local_devices()[: devices or None]
     if batch % len(devs):
         raise ValueError(f"batch={batch} must be a multiple of the {len(devs)} devices it is sharded over")
     sharding = NamedSharding(Mesh(np.array(devs), ("batch",)), PartitionSpec("batch"))
-    chunks = [seeds[i:i + batch] for i in range(0, len(seeds), batch)]
+    runner = mjx_world.make_batch_runner(spec, bp, full.waypoints, full.curve_style, full.min_radius,
+                                         max_steps, arrive_threshold, record_trajectory, slots=batch,
+                                         sharding=sharding if len(devs) > 1 else None)
+    # equal chunks (one compiled program; at most n_chunks - 1 padded episodes)
+    n_chunks = max(1, math.ceil(len(seeds) / max(int(chunk), 1)))
+    size = math.ceil(len(seeds) / n_chunks)
+    chunks = [seeds[i:i + size] for i in range(0, len(seeds), size)]
     bar = tqdm(total=len(seeds), unit="ep", disable=not progress_bar,
                desc=f"{sim.world_tag(world)}/{name} (compiling...)")
-    episodes, run_s, compile_s, slots = [], 0.0, None, 0
-    for chunk in chunks:
-        pad = chunk + [chunk[-1]] * (batch - len(chunk))  # a full chunk: one compiled program
-        keys = jax.device_put(jax.vmap(jax.random.PRNGKey)(jnp.asarray(pad)), sharding)
+    episodes, run_s, compile_s, slot_steps = [], 0.0, None, 0
+    for part in chunks:
+        pad = part + [part[-1]] * (size - len(part))
+        keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(pad))
         t0 = time.perf_counter()
         res = jax.block_until_ready(runner(keys))
         dt = time.perf_counter() - t0
@@ -88,26 +95,21 @@ def run(world, route, name: str, planner_cfg: dict, robot_cfg: dict, seeds: list
             bar.set_description(f"{sim.world_tag(world)}/{name} ({len(devs)} device{'s' * (len(devs) > 1)})")
         else:
             run_s += dt
-            slots += batch * int(np.max(np.asarray(res.steps)))
+            slot_steps += int(np.sum(np.asarray(res.steps)))
         eps = mjx_world.episode_dicts(res, pad, arrive_threshold, _polyline_length(full.waypoints),
-                                      record_trajectory, full.waypoints)[: len(chunk)]
+                                      record_trajectory, full.waypoints)[: len(part)]
         episodes += eps
-        bar.update(len(chunk))
+        bar.update(len(part))
         bar.set_postfix(ok=sum(e["success"] for e in episodes), coll=sum(e["collision"] for e in episodes))
     bar.close()
     if record_trajectory and episodes:
-        import jax  # noqa: PLC0415, F811
-
         scene = worlds.sample_scene(jax.random.PRNGKey(episodes[0]["seed"]), spec)
         episodes[0]["obstacles"] = worlds.outlines(spec, scene)
-    steps = sum(e["steps"] for e in episodes[len(chunks[0]):])
     timing = {
         "first_chunk_s": compile_s,
-        "note": "the first chunk includes tracing and compilation; the rates below exclude it",
-        "scene_steps_per_s": (steps / run_s) if run_s > 0 else None,
-        "batch_step_slots_per_s": (slots / run_s) if run_s > 0 else None,
-        "devices": len(devs),
-        "batch": batch,
+        "note": "the first chunk includes tracing and compilation; the rate excludes it",
+        "scene_steps_per_s": (slot_steps / run_s) if run_s > 0 else None,
+        "chunks": len(chunks), "chunk_episodes": size, "devices": len(devs), "batch": batch,
     }
     return {"episodes": episodes, "summary": sim.summarize(episodes), "timing": timing}
 
@@ -119,7 +121,7 @@ def main(cfg: DictConfig) -> dict:
     raw = OmegaConf.to_container(cfg, resolve=True)
     for key, kw in (("episodes", dict(integer=True, minimum=1)), ("seed_start", dict(integer=True, minimum=0)),
                     ("max_steps", dict(integer=True, minimum=1)), ("arrive_threshold", dict(positive=True)),
-                    ("batch", dict(integer=True, minimum=1))):
+                    ("batch", dict(integer=True, minimum=1)), ("chunk", dict(integer=True, minimum=1))):
         cli.number(raw, key, **kw)
     if raw["devices"] is not None:
         cli.number(raw, "devices", integer=True, minimum=1)
@@ -139,7 +141,7 @@ def main(cfg: DictConfig) -> dict:
     record = bool(raw["record_trajectory"]) or bool(raw["plot"])
     report = run(world, route, name, planner_cfg, raw["robot"], seeds, int(raw["batch"]),
                  int(raw["max_steps"]), float(raw["arrive_threshold"]), raw["devices"], record,
-                 bool(raw["progress_bar"]))
+                 bool(raw["progress_bar"]), int(raw["chunk"]))
     import jax  # noqa: PLC0415
 
     report["settings"] = {

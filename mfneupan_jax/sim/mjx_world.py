@@ -126,9 +126,14 @@ def robot_model():
 
 def make_batch_runner(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: np.ndarray,
                       curve_style: str = "line", min_radius: float = 4.0, max_steps: int = 1000,
-                      arrive_threshold: float = 0.1,
-                      record_trajectory: bool = False) -> Callable[[jax.Array], EpisodeBatch]:
-    """A jitted ``run(keys (B, 2)) -> EpisodeBatch`` of ``B`` episodes of ``spec`` (module doc).
+                      arrive_threshold: float = 0.1, record_trajectory: bool = False,
+                      slots: int = 32, sharding=None) -> Callable[[jax.Array], EpisodeBatch]:
+    """A jitted ``run(keys (N, 2)) -> EpisodeBatch`` of ``N`` episodes of ``spec`` (module doc).
+
+    The episodes run ``slots`` at a time (``vmap``); a slot whose episode ends starts the next
+    key's, so the batch stays full (a ``vmap`` of whole episodes would run every element until
+    the longest one ends). ``sharding``: a ``NamedSharding`` of the slot axis (over local
+    devices; ``slots`` a multiple of their number).
 
     ``waypoints`` ``(M, 3)``: the route from the robot's start (``irsim_env.build_route``).
     The planner's weights are baked in; new keys (seeds) reuse the compiled program.
@@ -165,7 +170,11 @@ def make_batch_runner(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: n
     S = int(max_steps)
     rec_len = S + 1 if record_trajectory else 1
 
-    def episode(key):
+    zero_f = jnp.zeros((), jnp.float32)
+    zero_i = jnp.zeros((), jnp.int32)
+
+    def init(key):
+        """The carry of an episode at its start (one slot)."""
         scene = worlds_lib.sample_scene(key, spec)
         obs = worlds_lib.init_obstacles(scene)
         data = mjx.make_data(m, impl=_IMPL).replace(qpos=start)
@@ -175,10 +184,8 @@ def make_batch_runner(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: n
         shapes, radius = worlds_lib.obstacle_arrays(scene, obs)
         clr0 = jnp.min(worlds_lib.robot_clearance(spec, start, shapes, radius))
         col0 = clr0 <= 0
-        zero_f = jnp.zeros((), jnp.float32)
-        zero_i = jnp.zeros((), jnp.int32)
-        carry = dict(
-            t=zero_i, data=data, pstate=pstate, obs=obs, mf=mf_carry,
+        return dict(
+            scene=scene, t=zero_i, data=data, pstate=pstate, obs=obs, mf=mf_carry,
             robot_vel=jnp.zeros(2, jnp.float32), pose=start,
             collision=col0, collision_step=jnp.where(col0, 0, -1).astype(jnp.int32),
             path=zero_f, min_clear=jnp.maximum(clr0, 0.0), arrived=jnp.zeros((), bool),
@@ -186,70 +193,71 @@ def make_batch_runner(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: n
             vel_n_mv=zero_i, poses=jnp.zeros((rec_len, 3), jnp.float32).at[0].set(start),
         )
 
-        def ended(c):
-            return (c["collision"] & stops_robot) | (jnp.linalg.norm(c["pose"][:2] - end) < arrive_threshold)
+    def over(c):
+        """The episode has ended: a collision that stops the robot, arrival, or the step limit."""
+        return ((c["collision"] & stops_robot) | (jnp.linalg.norm(c["pose"][:2] - end) < arrive_threshold)
+                | (c["t"] >= S))
 
-        def cond(c):
-            return (c["t"] < S) & ~ended(c)
+    def body(c):
+        """One control step of one slot (run_episode's order, module docstring)."""
+        scene = c["scene"]
+        pose = c["pose"]
+        shapes, radius = worlds_lib.obstacle_arrays(scene, c["obs"])
+        pts, hit, vel, owner = worlds_lib.lidar_scan(spec, pose, shapes, radius, c["obs"].vel)
+        if mf is None:
+            out = planner_lib.step(params, cfg, c["pstate"], pose, pts, hit,
+                                   vel if bp.true_velocities else None)
+            vel_sq, vel_n, vel_sq_mv, vel_n_mv = zero_f, zero_i, zero_f, zero_i
+            mf_new = ()
+        else:
+            pcfg = mf.perception_cfg
+            sensor = jnp.concatenate([pose[:2] + rotation(pose[2]) @ jnp.asarray(pcfg.sensor_offset[:2], jnp.float32),
+                                      pose[2:3] + pcfg.sensor_yaw])
+            cloud = (pts - sensor[None, :2]) @ rotation(sensor[2])
+            r = jnp.linalg.norm(cloud, axis=-1)
+            cmask = hit & (r >= pcfg.range_min) & (r <= pcfg.range_max)
+            cloud = jnp.where(cmask[:, None], cloud, 0.0)
+            per_state, pkey = c["mf"]
+            out, per_state, pkey, _, per = multiframe_lib.mf_planner_step(
+                params, cfg, pcfg, mf.prediction_cfg, mf.multiframe_cfg, per_state, c["pstate"],
+                pkey, cloud, cmask, pose, vel if bp.true_velocities else None)
+            mf_new = (per_state, pkey)
+            src = jnp.maximum(per.source_index, 0)
+            seen = per.mask & (per.source_index >= 0) & cmask[src]
+            err = jnp.sum((per.velocities - vel[src]) ** 2, -1)
+            moving = jnp.linalg.norm(vel[src], axis=-1) > 0.05
+            vel_sq = jnp.sum(jnp.where(seen, err, 0.0))
+            vel_n = jnp.sum(seen).astype(jnp.int32)
+            vel_sq_mv = jnp.sum(jnp.where(seen & moving, err, 0.0))
+            vel_n_mv = jnp.sum(seen & moving).astype(jnp.int32)
+        v, w = out.action[0], out.action[1]
+        qvel = jnp.stack([v * jnp.cos(pose[2]), v * jnp.sin(pose[2]), w])
+        with _mjx_numerics():
+            data = mjx.step(m, c["data"].replace(qvel=qvel.astype(c["data"].qvel.dtype)))
+        q = data.qpos[:3]
+        new_pose = jnp.stack([q[0], q[1], worlds_lib._wrap(q[2])]).astype(jnp.float32)
+        data = data.replace(qpos=data.qpos.at[2].set(new_pose[2]))
+        robot_vel = qvel[:2].astype(jnp.float32)
+        obs = worlds_lib.step_obstacles(spec, scene, c["obs"], pose, robot_vel)
+        shapes, radius = worlds_lib.obstacle_arrays(scene, obs)
+        clr = jnp.min(worlds_lib.robot_clearance(spec, new_pose, shapes, radius))
+        t1 = c["t"] + 1
+        hit_now = (clr <= 0) & ~c["collision"]
+        return dict(
+            scene=scene, t=t1, data=data, pstate=out.state, obs=obs, mf=mf_new, robot_vel=robot_vel,
+            pose=new_pose, collision=c["collision"] | (clr <= 0),
+            collision_step=jnp.where(hit_now, t1, c["collision_step"]),
+            path=c["path"] + jnp.linalg.norm(new_pose[:2] - pose[:2]),
+            min_clear=jnp.minimum(c["min_clear"], jnp.maximum(clr, 0.0)),
+            arrived=out.arrived, stopped=c["stopped"] + out.stopped.astype(jnp.int32),
+            breaks=c["breaks"] + out.stats.stall_break.astype(jnp.int32),
+            vel_sq=c["vel_sq"] + vel_sq, vel_n=c["vel_n"] + vel_n,
+            vel_sq_mv=c["vel_sq_mv"] + vel_sq_mv, vel_n_mv=c["vel_n_mv"] + vel_n_mv,
+            poses=(c["poses"].at[jnp.minimum(t1, rec_len - 1)].set(new_pose)
+                   if record_trajectory else c["poses"]),
+        )
 
-        def body(c):
-            pose = c["pose"]
-            shapes, radius = worlds_lib.obstacle_arrays(scene, c["obs"])
-            pts, hit, vel, owner = worlds_lib.lidar_scan(spec, pose, shapes, radius, c["obs"].vel)
-            if mf is None:
-                out = planner_lib.step(params, cfg, c["pstate"], pose, pts, hit,
-                                       vel if bp.true_velocities else None)
-                vel_sq, vel_n, vel_sq_mv, vel_n_mv = zero_f, zero_i, zero_f, zero_i
-                mf_new = ()
-            else:
-                pcfg = mf.perception_cfg
-                sensor = jnp.concatenate([pose[:2] + rotation(pose[2]) @ jnp.asarray(pcfg.sensor_offset[:2], jnp.float32),
-                                          pose[2:3] + pcfg.sensor_yaw])
-                cloud = (pts - sensor[None, :2]) @ rotation(sensor[2])
-                r = jnp.linalg.norm(cloud, axis=-1)
-                cmask = hit & (r >= pcfg.range_min) & (r <= pcfg.range_max)
-                cloud = jnp.where(cmask[:, None], cloud, 0.0)
-                per_state, pkey = c["mf"]
-                out, per_state, pkey, _, per = multiframe_lib.mf_planner_step(
-                    params, cfg, pcfg, mf.prediction_cfg, mf.multiframe_cfg, per_state, c["pstate"],
-                    pkey, cloud, cmask, pose, vel if bp.true_velocities else None)
-                mf_new = (per_state, pkey)
-                src = jnp.maximum(per.source_index, 0)
-                seen = per.mask & (per.source_index >= 0) & cmask[src]
-                err = jnp.sum((per.velocities - vel[src]) ** 2, -1)
-                moving = jnp.linalg.norm(vel[src], axis=-1) > 0.05
-                vel_sq = jnp.sum(jnp.where(seen, err, 0.0))
-                vel_n = jnp.sum(seen).astype(jnp.int32)
-                vel_sq_mv = jnp.sum(jnp.where(seen & moving, err, 0.0))
-                vel_n_mv = jnp.sum(seen & moving).astype(jnp.int32)
-            v, w = out.action[0], out.action[1]
-            qvel = jnp.stack([v * jnp.cos(pose[2]), v * jnp.sin(pose[2]), w])
-            with _mjx_numerics():
-                data = mjx.step(m, c["data"].replace(qvel=qvel.astype(c["data"].qvel.dtype)))
-            q = data.qpos[:3]
-            new_pose = jnp.stack([q[0], q[1], worlds_lib._wrap(q[2])]).astype(jnp.float32)
-            data = data.replace(qpos=data.qpos.at[2].set(new_pose[2]))
-            robot_vel = qvel[:2].astype(jnp.float32)
-            obs = worlds_lib.step_obstacles(spec, scene, c["obs"], pose, robot_vel)
-            shapes, radius = worlds_lib.obstacle_arrays(scene, obs)
-            clr = jnp.min(worlds_lib.robot_clearance(spec, new_pose, shapes, radius))
-            t1 = c["t"] + 1
-            hit_now = (clr <= 0) & ~c["collision"]
-            return dict(
-                t=t1, data=data, pstate=out.state, obs=obs, mf=mf_new, robot_vel=robot_vel,
-                pose=new_pose, collision=c["collision"] | (clr <= 0),
-                collision_step=jnp.where(hit_now, t1, c["collision_step"]),
-                path=c["path"] + jnp.linalg.norm(new_pose[:2] - pose[:2]),
-                min_clear=jnp.minimum(c["min_clear"], jnp.maximum(clr, 0.0)),
-                arrived=out.arrived, stopped=c["stopped"] + out.stopped.astype(jnp.int32),
-                breaks=c["breaks"] + out.stats.stall_break.astype(jnp.int32),
-                vel_sq=c["vel_sq"] + vel_sq, vel_n=c["vel_n"] + vel_n,
-                vel_sq_mv=c["vel_sq_mv"] + vel_sq_mv, vel_n_mv=c["vel_n_mv"] + vel_n_mv,
-                poses=(c["poses"].at[jnp.minimum(t1, rec_len - 1)].set(new_pose)
-                       if record_trajectory else c["poses"]),
-            )
-
-        c = jax.lax.while_loop(cond, body, carry)
+    def result(c) -> EpisodeBatch:
         return EpisodeBatch(
             steps=c["t"], collision=c["collision"], collision_step=c["collision_step"],
             path_length=c["path"], min_clearance=c["min_clear"],
@@ -259,7 +267,49 @@ def make_batch_runner(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: n
             rvo_overflow=c["obs"].overflow, poses=c["poses"],
         )
 
-    return jax.jit(jax.vmap(episode))
+    def constrain(tree):
+        if sharding is None:
+            return tree
+        return jax.tree.map(lambda a: jax.lax.with_sharding_constraint(a, sharding), tree)
+
+    def lead(mask, a):
+        return mask.reshape(mask.shape + (1,) * (a.ndim - 1))
+
+    def run(keys):
+        """All ``N = len(keys)`` episodes through ``slots`` slots: a slot whose episode ends
+        takes the next key, so the batch stays full until the queue is empty."""
+        N = keys.shape[0]
+        B = min(int(slots), N)
+        carry = constrain(jax.vmap(init)(keys[:B]))
+        proto = jax.eval_shape(lambda c: jax.vmap(result)(c), carry)
+        out0 = jax.tree.map(lambda a: jnp.zeros((N + 1,) + a.shape[1:], a.dtype), proto)
+
+        def loop_body(st):
+            carry, ep, active, nxt, out = st
+            go = ~jax.vmap(over)(carry)  # an episode that has ended stays as it ended
+            stepped = jax.vmap(body)(carry)
+            carry = jax.tree.map(lambda n, o: jnp.where(lead(go, n), n, o), stepped, carry)
+            fin = active & jax.vmap(over)(carry)
+            idx = jnp.where(fin, ep, N)  # row N collects the slots that did not finish
+            out = jax.tree.map(lambda o, r: o.at[idx].set(r), out, jax.vmap(result)(carry))
+
+            def refill(args):
+                carry, ep, active, nxt = args
+                new_ep = nxt + jnp.cumsum(fin.astype(jnp.int32)) - 1
+                take = fin & (new_ep < N)
+                fresh = jax.vmap(init)(keys[jnp.clip(new_ep, 0, N - 1)])
+                carry = jax.tree.map(lambda f, o: jnp.where(lead(take, f), f, o), fresh, carry)
+                return (constrain(carry), jnp.where(take, new_ep, ep), jnp.where(fin, take, active),
+                        nxt + jnp.sum(take).astype(jnp.int32))
+
+            carry, ep, active, nxt = jax.lax.cond(fin.any(), refill, lambda a: a, (carry, ep, active, nxt))
+            return carry, ep, active, nxt, out
+
+        st = (carry, jnp.arange(B, dtype=jnp.int32), jnp.ones((B,), bool), jnp.asarray(B, jnp.int32), out0)
+        st = jax.lax.while_loop(lambda st: st[2].any(), loop_body, st)
+        return jax.tree.map(lambda o: o[:N], st[4])
+
+    return jax.jit(run)
 
 
 def episode_dicts(batch: EpisodeBatch, seeds, arrive_threshold: float, route_length_m: float,
