@@ -72,11 +72,28 @@ def test_run_batch_sharded_over_two_devices_equals_one_device(tmp_path):
         assert a == b
 
 
-def test_run_batch_refuses_what_it_cannot_run(tmp_path):
-    from mfneupan_jax.sim import mjx_world
+def test_dwa_runs_in_the_batch_engine_and_bad_input_is_refused(tmp_path):
+    """planner=dwa batched in MJX (more episodes than slots: slots refill) reaches the goal of
+    the small world clear of obstacles; an unregistered planner and a bad value are refused."""
+    from mfneupan_jax import sim
+    from mfneupan_jax.sim import mjx_world, worlds
 
+    world = sim.resolve_world("small", ROOT / "configs" / "worlds")
+    spec = worlds.load_world(world)
+    bp = mjx_world.batch_planner("dwa", {}, {"length": 1.6, "width": 2.0})
+    assert bp.is_dwa
+    full = sim.build_route(np.asarray(spec.robot_start), np.asarray(spec.robot_goal), None)
+    import jax
+    import jax.numpy as jnp
+
+    run = mjx_world.make_batch_runner(spec, bp, full.waypoints, max_steps=120, slots=2)
+    res = run(jax.vmap(jax.random.PRNGKey)(jnp.arange(3)))
+    eps = mjx_world.episode_dicts(res, [0, 1, 2], 0.1, 8.0)
+    assert [e["seed"] for e in eps] == [0, 1, 2]
+    assert all(e["success"] and e["min_clearance_m"] > 0.5 for e in eps), eps
+    assert len({e["steps"] for e in eps}) == 1  # a static world: the same episode for every seed
     with pytest.raises(ValueError, match="does not run in the batch engine"):
-        mjx_world.batch_planner("dwa", {}, None)
+        mjx_world.batch_planner("my_planner", {}, None)
     res = subprocess.run([sys.executable, str(ROOT / "eval" / "run_batch.py"), "batch=0",
                           "progress_bar=false", f"hydra.run.dir={tmp_path}/h"],
                          capture_output=True, text=True, cwd=tmp_path)

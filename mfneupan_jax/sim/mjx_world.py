@@ -10,7 +10,7 @@ IR-SIM, in the same order:
    centre is within ``arrive_threshold`` of the route end;
 2. cast the lidar exactly against the obstacle shapes (:func:`worlds.lidar_scan`);
 3. run the planner on the returns (single frame: :func:`mfneupan_jax.planner.step` on the world
-   points, with each point's true velocity for ``*_gtvel``; MfNeuPAN:
+   points, with each point's true velocity for ``*_gtvel``; DWA: :func:`mfneupan_jax.dwa.step`; MfNeuPAN:
    :func:`mfneupan_jax.multiframe.mf_planner_step` on the sensor-frame cloud with perception's
    state carried from step to step);
 4. move the robot with ``mjx.step`` (a planar base with slide-x, slide-y, hinge-yaw joints,
@@ -49,14 +49,21 @@ __all__ = ["BatchPlanner", "EpisodeBatch", "batch_planner", "make_batch_runner",
 class BatchPlanner:
     """What the batched loop runs: the planner (and MfNeuPAN's configs) and its inputs.
 
+    ``planner``: the single-frame planner or DWA (:class:`mfneupan_jax.dwa.DWAPlanner`);
     ``multiframe``: a :class:`mfneupan_jax.multiframe.MfNeuPAN` (its perception, prediction and
     multi-frame configs and seed), or ``None`` for the single-frame planner; ``true_velocities``:
     hand the planner (or perception) each point's true velocity (the ``*_gtvel`` oracles).
     """
 
-    planner: Any  # mfneupan_jax.planner.Planner
+    planner: Any  # mfneupan_jax.planner.Planner, or mfneupan_jax.dwa.DWAPlanner
     multiframe: Any = None  # mfneupan_jax.multiframe.MfNeuPAN
     true_velocities: bool = False
+
+    @property
+    def is_dwa(self) -> bool:
+        from mfneupan_jax.dwa import DWAPlanner  # noqa: PLC0415
+
+        return isinstance(self.planner, DWAPlanner)
 
 
 def batch_planner(name: str, planner_cfg: Mapping[str, Any], robot_cfg: Mapping[str, Any] | None,
@@ -64,7 +71,7 @@ def batch_planner(name: str, planner_cfg: Mapping[str, Any], robot_cfg: Mapping[
     """The :class:`BatchPlanner` of a registered controller (``planner=`` config group name).
 
     Raises:
-      ValueError: a controller the batch engine does not run (``dwa``; one registered by a user).
+      ValueError: a controller the batch engine does not run (one registered by a user).
     """
     from mfneupan_jax.sim import controllers as c  # noqa: PLC0415
 
@@ -75,13 +82,18 @@ def batch_planner(name: str, planner_cfg: Mapping[str, Any], robot_cfg: Mapping[
     if factory in (c._neupan_factory, c._neupan_gtvel_factory):
         return BatchPlanner(planner_lib.Planner.from_dict(cfg, robot, checkpoint=checkpoint),
                             None, factory is c._neupan_gtvel_factory)
+    if factory is c.dwa_controller:
+        from mfneupan_jax.dwa import DWAPlanner  # noqa: PLC0415
+
+        return BatchPlanner(DWAPlanner.from_dict(cfg, robot))
     if factory in (c.mfneupan_controller, c.mfneupan_oracle_controller):
         from mfneupan_jax.multiframe import MfNeuPAN  # noqa: PLC0415
 
         mf = MfNeuPAN.from_dict(cfg, robot, checkpoint=checkpoint)
         return BatchPlanner(mf.planner, mf, factory is c.mfneupan_oracle_controller)
     runs = sorted(k for k, f in c.CONTROLLERS.items() if f in (
-        c._neupan_factory, c._neupan_gtvel_factory, c.mfneupan_controller, c.mfneupan_oracle_controller))
+        c._neupan_factory, c._neupan_gtvel_factory, c.mfneupan_controller, c.mfneupan_oracle_controller,
+        c.dwa_controller))
     raise ValueError(f"controller {name!r} does not run in the batch engine; it runs {runs} "
                      "(use eval/run_irsim.py for the others)")
 
@@ -104,6 +116,21 @@ class EpisodeBatch(NamedTuple):
     vel_n_moving: jax.Array
     rvo_overflow: jax.Array  # int, mover-steps with more RVO neighbours than the spec's max
     poses: jax.Array  # (S + 1, 3) the robot's poses (with record_trajectory; else (1, 3))
+
+
+class _Out(NamedTuple):
+    """What the loop uses of a planner's output."""
+
+    action: jax.Array
+    arrived: jax.Array
+    state: Any
+    stopped: jax.Array
+    stall_break: jax.Array
+
+
+def _out(o) -> _Out:
+    return _Out(action=o.action, arrived=o.arrived, state=o.state, stopped=o.stopped,
+                stall_break=o.stats.stall_break)
 
 
 def robot_model():
@@ -149,6 +176,7 @@ def make_batch_runner(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: n
         raise ValueError(f"planner step_time {cfg.step_time} differs from the world's {spec.dt}")
     B = spec.lidar.number
     mf = bp.multiframe
+    dwa = bp.is_dwa
     limit = cfg.max_input_points if mf is None else mf.multiframe_cfg.max_input_points
     if B > limit:
         raise ValueError(f"the lidar has {B} beams, more than the planner's {limit} input points")
@@ -163,9 +191,14 @@ def make_batch_runner(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: n
     model.opt.timestep = spec.dt
     m = mjx.put_model(model, impl=_IMPL)
     start = jnp.asarray(spec.robot_start, jnp.float32)
-    path = planner_lib.make_path(cfg, np.asarray(waypoints, np.float64), curve_style, min_radius)
+    if dwa:
+        from mfneupan_jax import dwa as dwa_lib  # noqa: PLC0415
+
+        path = dwa_lib.make_path(cfg, np.asarray(waypoints, np.float64), curve_style, min_radius)
+    else:
+        path = planner_lib.make_path(cfg, np.asarray(waypoints, np.float64), curve_style, min_radius)
     end = jnp.asarray(np.asarray(waypoints, np.float64)[-1, :2], jnp.float32)
-    params = planner.params
+    params = None if dwa else planner.params
     stops_robot = spec.collision_mode != "unobstructed"
     S = int(max_steps)
     rec_len = S + 1 if record_trajectory else 1
@@ -178,7 +211,7 @@ def make_batch_runner(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: n
         scene = worlds_lib.sample_scene(key, spec)
         obs = worlds_lib.init_obstacles(scene)
         data = mjx.make_data(m, impl=_IMPL).replace(qpos=start)
-        pstate = planner_lib.init_state(cfg, path, start)
+        pstate = dwa_lib.init_state(cfg, path) if dwa else planner_lib.init_state(cfg, path, start)
         mf_carry = () if mf is None else (perception_lib.init_state(mf.perception_cfg),
                                           jax.random.PRNGKey(mf.seed))
         shapes, radius = worlds_lib.obstacle_arrays(scene, obs)
@@ -204,9 +237,15 @@ def make_batch_runner(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: n
         pose = c["pose"]
         shapes, radius = worlds_lib.obstacle_arrays(scene, c["obs"])
         pts, hit, vel, owner = worlds_lib.lidar_scan(spec, pose, shapes, radius, c["obs"].vel)
-        if mf is None:
-            out = planner_lib.step(params, cfg, c["pstate"], pose, pts, hit,
-                                   vel if bp.true_velocities else None)
+        if dwa:
+            o = dwa_lib.step(cfg, planner.geom, c["pstate"], pose, pts, hit)
+            out = _Out(action=o.action, arrived=o.arrived, state=o.state,
+                       stopped=jnp.all(o.action == 0.0), stall_break=jnp.zeros((), bool))
+            vel_sq, vel_n, vel_sq_mv, vel_n_mv = zero_f, zero_i, zero_f, zero_i
+            mf_new = ()
+        elif mf is None:
+            out = _out(planner_lib.step(params, cfg, c["pstate"], pose, pts, hit,
+                                        vel if bp.true_velocities else None))
             vel_sq, vel_n, vel_sq_mv, vel_n_mv = zero_f, zero_i, zero_f, zero_i
             mf_new = ()
         else:
@@ -221,6 +260,7 @@ def make_batch_runner(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: n
             out, per_state, pkey, _, per = multiframe_lib.mf_planner_step(
                 params, cfg, pcfg, mf.prediction_cfg, mf.multiframe_cfg, per_state, c["pstate"],
                 pkey, cloud, cmask, pose, vel if bp.true_velocities else None)
+            out = _out(out)
             mf_new = (per_state, pkey)
             src = jnp.maximum(per.source_index, 0)
             seen = per.mask & (per.source_index >= 0) & cmask[src]
@@ -250,7 +290,7 @@ def make_batch_runner(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: n
             path=c["path"] + jnp.linalg.norm(new_pose[:2] - pose[:2]),
             min_clear=jnp.minimum(c["min_clear"], jnp.maximum(clr, 0.0)),
             arrived=out.arrived, stopped=c["stopped"] + out.stopped.astype(jnp.int32),
-            breaks=c["breaks"] + out.stats.stall_break.astype(jnp.int32),
+            breaks=c["breaks"] + out.stall_break.astype(jnp.int32),
             vel_sq=c["vel_sq"] + vel_sq, vel_n=c["vel_n"] + vel_n,
             vel_sq_mv=c["vel_sq_mv"] + vel_sq_mv, vel_n_mv=c["vel_n_mv"] + vel_n_mv,
             poses=(c["poses"].at[jnp.minimum(t1, rec_len - 1)].set(new_pose)
