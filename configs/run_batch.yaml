@@ -6,6 +6,9 @@ defaults:
   - robot: diff
   # planner=mfneupan's prediction mode, as in run_irsim.yaml
   - prediction: none
+  # suite=reference|builtin|paper: every world of a configs/suite/ file (its routes and episode
+  # counts) in one JSON of cells, as eval/run_suite.py writes; null: the single world= below
+  - suite: null
   - _self_
 
 world: random_dynamic  # an IR-SIM YAML path, or a shipped world in configs/worlds/

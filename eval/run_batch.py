@@ -114,6 +114,70 @@ def run(world, route, name: str, planner_cfg: dict, robot_cfg: dict, seeds: list
     return {"episodes": episodes, "summary": sim.summarize(episodes), "timing": timing}
 
 
+def _settings(raw, world, route, name, seeds, planner_cfg) -> dict:
+    import jax  # noqa: PLC0415
+
+    return {
+        "simulator": "mjx", "world": str(world), "route": str(route) if route else None,
+        "controller": name, "seeds": seeds, "batch": int(raw["batch"]), "chunk": int(raw["chunk"]),
+        "max_steps": int(raw["max_steps"]), "arrive_threshold": float(raw["arrive_threshold"]),
+        "planner": planner_cfg, "robot": raw["robot"], "versions": sim.versions(),
+        "machine": platform.machine(), "cpu": sim.cpu_name(), "xla_flags": os.environ.get("XLA_FLAGS"),
+        "backend": jax.default_backend(),
+    }
+
+
+def _suite(raw: dict, name: str) -> list:
+    """``suite=``: every world of the suite with its route and episode count (``seed_start`` on),
+    one JSON of cells as ``eval/run_suite.py`` writes it, a CSV and a Markdown table."""
+    suite = raw["suite"]
+    unknown = sorted(set(suite.get("only") or []) - {w["name"] for w in suite["worlds"]})
+    if unknown:
+        raise ValueError(f"suite.only names unknown worlds {unknown}")
+    worlds = [w for w in suite["worlds"] if not suite.get("only") or w["name"] in suite["only"]]
+    out = _abs(raw["out"]) if raw["out"] else pathlib.Path(HydraConfig.get().runtime.output_dir) / (
+        f"batch_suite_{suite['name']}_{name}.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    keep = sim.overridden_keys(HydraConfig.get().overrides.task)
+    rows = []
+    for w in worlds:
+        world = sim.resolve_world(ROOT / w["world"] if not pathlib.Path(w["world"]).is_absolute()
+                                  else w["world"], ROOT / "configs" / "worlds")
+        route_path = (ROOT / w["route"]) if w.get("route") else None
+        route = sim.load_route(route_path) if route_path else None
+        seeds = list(range(int(raw["seed_start"]), int(raw["seed_start"]) + int(w.get("episodes", 1))))
+        pcfg = sim.with_route_settings(raw["planner"], route_path, keep=keep)
+        report = run(world, route, name, pcfg, raw["robot"], seeds, int(raw["batch"]), int(raw["max_steps"]),
+                     float(raw["arrive_threshold"]), raw["devices"], False, bool(raw["progress_bar"]),
+                     int(raw["chunk"]))
+        rows.append({"world": w["name"], "planner": name, "seeds": seeds, "summary": report["summary"],
+                     "episodes": report["episodes"], "timing": report["timing"],
+                     "settings": _settings(raw, world, route_path, name, seeds, pcfg)})
+    out.write_text(json.dumps({"suite": suite, "simulator": "mjx", "max_steps": int(raw["max_steps"]),
+                               "cells": rows, "versions": sim.versions(), "cpu": sim.cpu_name()}, indent=1))
+    head = ["world", "planner", "success", "episodes", "success_ci95_low", "success_ci95_high",
+            "collision", "timeout", "path_m_median_of_successes"]
+    lines = ["| world | planner | success (95% CI) | collision | timeout | path m (median, successes) |",
+             "|---|---|---|---|---|---|"]
+    with open(out.with_suffix(".csv"), "w", newline="") as f:
+        wr = csv.writer(f)
+        wr.writerow(head)
+        for r in rows:
+            s = r["summary"]
+            ci = s.get("success_rate_ci95") or [None, None]
+            path = s.get("path_length_m_median_of_successes")
+            wr.writerow([r["world"], name, s["success"], s["episodes"], ci[0], ci[1], s["collision"],
+                         s["timeout"], path])
+            ci_txt = f" ({ci[0]:.2f}-{ci[1]:.2f})" if ci[0] is not None else ""
+            lines.append(f"| {r['world']} | {name} | {s['success']}/{s['episodes']}{ci_txt} | {s['collision']} "
+                         f"| {s['timeout']} | {'-' if path is None else f'{path:.2f}'} |")
+    table = "\n".join(lines)
+    out.with_suffix(".md").write_text(table + "\n")
+    print(table)
+    print(f"wrote {out} (+ .csv, .md)")
+    return rows
+
+
 @hydra.main(version_base=None, config_path="../configs", config_name="run_batch")
 @cli.user_errors
 def main(cfg: DictConfig) -> dict:
@@ -126,6 +190,8 @@ def main(cfg: DictConfig) -> dict:
     if raw["devices"] is not None:
         cli.number(raw, "devices", integer=True, minimum=1)
     name = raw["controller"] or HydraConfig.get().runtime.choices.get("planner")
+    if raw.get("suite"):
+        return _suite(raw, name)
     world_arg = str(raw["world"])
     world = sim.resolve_world(_abs(world_arg) if _abs(world_arg).is_file() else world_arg,
                               ROOT / "configs" / "worlds")
@@ -142,16 +208,7 @@ def main(cfg: DictConfig) -> dict:
     report = run(world, route, name, planner_cfg, raw["robot"], seeds, int(raw["batch"]),
                  int(raw["max_steps"]), float(raw["arrive_threshold"]), raw["devices"], record,
                  bool(raw["progress_bar"]), int(raw["chunk"]))
-    import jax  # noqa: PLC0415
-
-    report["settings"] = {
-        "simulator": "mjx", "world": str(world), "route": str(_abs(raw["route"])) if raw["route"] else None,
-        "controller": name, "seeds": seeds, "batch": int(raw["batch"]),
-        "max_steps": int(raw["max_steps"]), "arrive_threshold": float(raw["arrive_threshold"]),
-        "planner": planner_cfg, "robot": raw["robot"], "versions": sim.versions(),
-        "machine": platform.machine(), "cpu": sim.cpu_name(), "xla_flags": os.environ.get("XLA_FLAGS"),
-        "backend": jax.default_backend(),
-    }
+    report["settings"] = _settings(raw, world, raw["route"] and _abs(raw["route"]), name, seeds, planner_cfg)
     if raw["plot"]:
         from mfneupan_jax.plots import episodes_figure  # noqa: PLC0415
         episodes_figure(report, title=f"{sim.world_tag(world)} / {name} (MJX)").savefig(out.with_suffix(".png"), dpi=110)
