@@ -46,7 +46,7 @@ tune:                      # mfneupan_jax.tuning.TuneConfig
 planner_velocities: null   # true: the planner (mfneupan: perception) gets each lidar point's true
                            # obstacle velocity; null: true for neupan*, *_gtvel, false for mfneupan
 devices: null              # local devices the rollouts are sharded over (null: as many as divide
-                           # tune.batch; a CPU host has one per core, see train/tune_weights.py)
+                           # tune.batch; a CPU host has one unless MFNEUPAN_SHARD_DEVICES=N)
 out_dir: ${hydra:runtime.output_dir}   # tune_weights.json / .csv / .png, tuned_weights.yaml
 progress_bar: true
 plot: true

@@ -10,10 +10,11 @@ The same world YAMLs, planner configs, episode rules and per-episode JSON keys a
 {"episodes", "summary", "settings"}, a CSV and a PNG beside it, and prints a table;
 ``eval/compare_runs.py`` compares it with an IR-SIM run (as distributions: a seed draws a
 different scene in each simulator). Episodes run ``batch`` at a time (a slot whose episode ends
-takes the next seed), about ``chunk`` per compiled call (one progress-bar update each), the
-slots sharded over the local devices; on a CPU host the process gets one XLA device per core
-(``--xla_force_host_platform_device_count``, set below before jax is imported; set
-``MFNEUPAN_SHARD_DEVICES=1`` to keep one). Relative paths are resolved against the directory you
+takes the next seed), about ``chunk`` per compiled call (one progress-bar update each), each
+local device running its share of the chunk's queue on its own (``shard_map``). A CPU host
+has one device unless ``MFNEUPAN_SHARD_DEVICES=N`` asks for ``N`` host devices
+(``--xla_force_host_platform_device_count``, set below before jax is imported); with 8 slots per
+host device some runs stall (docs/batch_engine.md), so it is off by default. Relative paths are resolved against the directory you
 launched from.
 """
 
@@ -23,9 +24,10 @@ import os
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 if "XLA_FLAGS" not in os.environ:
-    _n = int(os.environ.get("MFNEUPAN_SHARD_DEVICES", "0")) or len(os.sched_getaffinity(0))
-    os.environ["XLA_FLAGS"] = (f"--xla_force_host_platform_device_count={_n} "
-                               "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+    # MFNEUPAN_SHARD_DEVICES=N: N host CPU devices (off by default, see docs/batch_engine.md)
+    _n = int(os.environ.get("MFNEUPAN_SHARD_DEVICES", "1"))
+    os.environ["XLA_FLAGS"] = ((f"--xla_force_host_platform_device_count={_n} " if _n > 1 else "")
+                               + "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
 
 import csv  # noqa: E402
 import json  # noqa: E402
@@ -61,7 +63,7 @@ def run(world, route, name: str, planner_cfg: dict, robot_cfg: dict, seeds: list
     import jax  # noqa: PLC0415
     import jax.numpy as jnp  # noqa: PLC0415
     import numpy as np  # noqa: PLC0415
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: PLC0415
+    from jax.sharding import Mesh  # noqa: PLC0415
 
     from mfneupan_jax.sim import mjx_world, worlds  # noqa: PLC0415
     from mfneupan_jax.sim.metrics import _polyline_length  # noqa: PLC0415
@@ -73,13 +75,13 @@ def run(world, route, name: str, planner_cfg: dict, robot_cfg: dict, seeds: list
     devs = jax.local_devices()[: devices or None]
     if batch % len(devs):
         raise ValueError(f"batch={batch} must be a multiple of the {len(devs)} devices it is sharded over")
-    sharding = NamedSharding(Mesh(np.array(devs), ("batch",)), PartitionSpec("batch"))
+    mesh = Mesh(np.array(devs), ("batch",)) if len(devs) > 1 else None
     runner = mjx_world.make_batch_runner(spec, bp, full.waypoints, full.curve_style, full.min_radius,
                                          max_steps, arrive_threshold, record_trajectory, slots=batch,
-                                         sharding=sharding if len(devs) > 1 else None)
-    # equal chunks (one compiled program; at most n_chunks - 1 padded episodes)
+                                         mesh=mesh)
+    # equal chunks, a multiple of the devices (one compiled program; few padded episodes)
     n_chunks = max(1, math.ceil(len(seeds) / max(int(chunk), 1)))
-    size = math.ceil(len(seeds) / n_chunks)
+    size = math.ceil(math.ceil(len(seeds) / n_chunks) / len(devs)) * len(devs)
     chunks = [seeds[i:i + size] for i in range(0, len(seeds), size)]
     bar = tqdm(total=len(seeds), unit="ep", disable=not progress_bar,
                desc=f"{sim.world_tag(world)}/{name} (compiling...)")

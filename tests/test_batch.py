@@ -32,66 +32,64 @@ def _run_batch_module():
     return mod
 
 
-def test_run_batch_sharded_over_two_devices_equals_one_device(tmp_path):
-    """Three episodes of the small world in chunks of two (the last one padded), sharded over two
-    forced host devices by the CLI, are the episodes of the same chunks on one device."""
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2 "
+def _cli(tmp_path, *args, devices=2):
+    env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices} "
            "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"}
     out = tmp_path / "b.json"
-    res = subprocess.run([sys.executable, str(ROOT / "eval" / "run_batch.py"), "world=small",
-                          "planner=neupan", "episodes=3", "batch=2", "max_steps=40", f"out={out}",
+    res = subprocess.run([sys.executable, str(ROOT / "eval" / "run_batch.py"), *args, f"out={out}",
                           "progress_bar=false", f"hydra.run.dir={tmp_path}/h"],
                          capture_output=True, text=True, cwd=tmp_path, env=env)
     assert res.returncode == 0, res.stderr[-3000:]
-    report = json.loads(out.read_text())
+    return json.loads(out.read_text()), out
+
+
+def test_run_batch_sharded_over_two_devices_equals_one_device(tmp_path):
+    """Five episodes of the small world through two slots (slots refill), each of two forced host
+    devices running its share of the queue (shard_map), are the episodes of one device; the JSON
+    has run_irsim's per-episode keys, with a CSV and a PNG beside it."""
+    report, out = _cli(tmp_path, "world=small", "planner=dwa", "episodes=5", "batch=2", "chunk=6",
+                       "max_steps=120")
     assert out.with_suffix(".csv").is_file() and out.with_suffix(".png").is_file()
     assert report["timing"]["devices"] == 2 and report["settings"]["simulator"] == "mjx"
     eps = report["episodes"]
-    assert [e["seed"] for e in eps] == [0, 1, 2]
+    assert [e["seed"] for e in eps] == [0, 1, 2, 3, 4]
     assert all(set(e) == _IRSIM_KEYS | {"rvo_overflow_steps"} for e in eps)
-    assert report["summary"]["episodes"] == 3
-    # the small world is static with a fixed start: every seed is the same episode, and the
-    # neupan planner drives it as in IR-SIM (tests/test_irsim.py: 7.9-9.0 m, clear of obstacles)
-    assert all(e["success"] and not e["collision"] for e in eps)
-    assert 7.9 < eps[0]["path_length_m"] < 9.0 and eps[0]["min_clearance_m"] > 1.0
+    assert report["summary"]["episodes"] == 5
+    # a static world with a fixed start: every seed is the same episode, to the goal and clear
+    assert all(e["success"] and e["min_clearance_m"] > 0.5 for e in eps), eps
+    assert len({e["steps"] for e in eps}) == 1
 
-    # the same chunks on one device (this process)
+    # the same chunk on one device (this process)
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
     from mfneupan_jax import sim
 
     with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base=None):
-        cfg = OmegaConf.to_container(compose(config_name="run_batch", overrides=["planner=neupan"]),
+        cfg = OmegaConf.to_container(compose(config_name="run_batch", overrides=["planner=dwa"]),
                                      resolve=True)
     world = sim.resolve_world("small", ROOT / "configs" / "worlds")
-    one = _run_batch_module().run(world, None, "neupan", cfg["planner"], cfg["robot"], [0, 1, 2],
-                                  2, 40, 0.1, devices=1, progress_bar=False)
+    one = _run_batch_module().run(world, None, "dwa", cfg["planner"], cfg["robot"], [0, 1, 2, 3, 4],
+                                  2, 120, 0.1, devices=1, progress_bar=False, chunk=6)
     assert one["timing"]["devices"] == 1
     for a, b in zip(one["episodes"], eps):
         assert a == b
 
 
-def test_dwa_runs_in_the_batch_engine_and_bad_input_is_refused(tmp_path):
-    """planner=dwa batched in MJX (more episodes than slots: slots refill) reaches the goal of
-    the small world clear of obstacles; an unregistered planner and a bad value are refused."""
-    from mfneupan_jax import sim
-    from mfneupan_jax.sim import mjx_world, worlds
+@pytest.mark.slow
+def test_run_batch_neupan_drives_the_small_world_as_in_irsim(tmp_path):
+    """planner=neupan in MJX on the small world: the episode of tests/test_irsim.py (7.9-9.0 m,
+    clear of obstacles)."""
+    report, _ = _cli(tmp_path, "world=small", "planner=neupan", "episodes=2", "batch=2", "max_steps=60",
+                     "plot=false", devices=1)
+    for e in report["episodes"]:
+        assert e["success"] and not e["collision"]
+        assert 7.9 < e["path_length_m"] < 9.0 and e["min_clearance_m"] > 1.0
 
-    world = sim.resolve_world("small", ROOT / "configs" / "worlds")
-    spec = worlds.load_world(world)
-    bp = mjx_world.batch_planner("dwa", {}, {"length": 1.6, "width": 2.0})
-    assert bp.is_dwa
-    full = sim.build_route(np.asarray(spec.robot_start), np.asarray(spec.robot_goal), None)
-    import jax
-    import jax.numpy as jnp
 
-    run = mjx_world.make_batch_runner(spec, bp, full.waypoints, max_steps=120, slots=2)
-    res = run(jax.vmap(jax.random.PRNGKey)(jnp.arange(3)))
-    eps = mjx_world.episode_dicts(res, [0, 1, 2], 0.1, 8.0)
-    assert [e["seed"] for e in eps] == [0, 1, 2]
-    assert all(e["success"] and e["min_clearance_m"] > 0.5 for e in eps), eps
-    assert len({e["steps"] for e in eps}) == 1  # a static world: the same episode for every seed
+def test_run_batch_refuses_what_it_cannot_run(tmp_path):
+    from mfneupan_jax.sim import mjx_world
+
     with pytest.raises(ValueError, match="does not run in the batch engine"):
         mjx_world.batch_planner("my_planner", {}, None)
     res = subprocess.run([sys.executable, str(ROOT / "eval" / "run_batch.py"), "batch=0",

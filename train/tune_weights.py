@@ -25,14 +25,15 @@ from __future__ import annotations
 
 import os
 
-# One XLA/BLAS thread per device, set before jax/numpy are imported (see STACK_NOTES); on a CPU
-# host one XLA device per core, so the rollouts are sharded over every core (an explicit
-# XLA_FLAGS wins; MFNEUPAN_SHARD_DEVICES=1 keeps one device).
+# One XLA/BLAS thread per device, set before jax/numpy are imported (see STACK_NOTES). The
+# rollouts are sharded over the local devices; a CPU host has one unless MFNEUPAN_SHARD_DEVICES=N
+# asks for N host devices (an explicit XLA_FLAGS wins).
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 if "XLA_FLAGS" not in os.environ:
-    _n = int(os.environ.get("MFNEUPAN_SHARD_DEVICES", "0")) or len(os.sched_getaffinity(0))
-    os.environ["XLA_FLAGS"] = (f"--xla_force_host_platform_device_count={_n} "
-                               "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+    # MFNEUPAN_SHARD_DEVICES=N: N host CPU devices (off by default, see docs/batch_engine.md)
+    _n = int(os.environ.get("MFNEUPAN_SHARD_DEVICES", "1"))
+    os.environ["XLA_FLAGS"] = ((f"--xla_force_host_platform_device_count={_n} " if _n > 1 else "")
+                               + "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
 
 import csv  # noqa: E402
 import json  # noqa: E402
