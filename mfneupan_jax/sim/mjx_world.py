@@ -154,13 +154,14 @@ def robot_model():
 def make_batch_runner(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: np.ndarray,
                       curve_style: str = "line", min_radius: float = 4.0, max_steps: int = 1000,
                       arrive_threshold: float = 0.1, record_trajectory: bool = False,
-                      slots: int = 32, sharding=None) -> Callable[[jax.Array], EpisodeBatch]:
+                      slots: int = 32, mesh=None) -> Callable[[jax.Array], EpisodeBatch]:
     """A jitted ``run(keys (N, 2)) -> EpisodeBatch`` of ``N`` episodes of ``spec`` (module doc).
 
     The episodes run ``slots`` at a time (``vmap``); a slot whose episode ends starts the next
     key's, so the batch stays full (a ``vmap`` of whole episodes would run every element until
-    the longest one ends). ``sharding``: a ``NamedSharding`` of the slot axis (over local
-    devices; ``slots`` a multiple of their number).
+    the longest one ends). ``mesh``: a 1-D ``jax.sharding.Mesh`` of local devices; each runs
+    its own queue (``shard_map``: ``N / D`` keys through ``slots / D`` slots, its loop stopping
+    on its own, no collectives), so ``N`` and ``slots`` must be multiples of the ``D`` devices.
 
     ``waypoints`` ``(M, 3)``: the route from the robot's start (``irsim_env.build_route``).
     The planner's weights are baked in; new keys (seeds) reuse the compiled program.
@@ -307,20 +308,19 @@ def make_batch_runner(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: n
             rvo_overflow=c["obs"].overflow, poses=c["poses"],
         )
 
-    def constrain(tree):
-        if sharding is None:
-            return tree
-        return jax.tree.map(lambda a: jax.lax.with_sharding_constraint(a, sharding), tree)
-
     def lead(mask, a):
         return mask.reshape(mask.shape + (1,) * (a.ndim - 1))
+
+    n_dev = 1 if mesh is None else int(mesh.devices.size)
+    if slots % n_dev:
+        raise ValueError(f"slots={slots} must be a multiple of the {n_dev} devices of the mesh")
 
     def run(keys):
         """All ``N = len(keys)`` episodes through ``slots`` slots: a slot whose episode ends
         takes the next key, so the batch stays full until the queue is empty."""
         N = keys.shape[0]
-        B = min(int(slots), N)
-        carry = constrain(jax.vmap(init)(keys[:B]))
+        B = min(int(slots) // n_dev, N)
+        carry = jax.vmap(init)(keys[:B])
         proto = jax.eval_shape(lambda c: jax.vmap(result)(c), carry)
         out0 = jax.tree.map(lambda a: jnp.zeros((N + 1,) + a.shape[1:], a.dtype), proto)
 
@@ -339,7 +339,7 @@ def make_batch_runner(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: n
                 take = fin & (new_ep < N)
                 fresh = jax.vmap(init)(keys[jnp.clip(new_ep, 0, N - 1)])
                 carry = jax.tree.map(lambda f, o: jnp.where(lead(take, f), f, o), fresh, carry)
-                return (constrain(carry), jnp.where(take, new_ep, ep), jnp.where(fin, take, active),
+                return (carry, jnp.where(take, new_ep, ep), jnp.where(fin, take, active),
                         nxt + jnp.sum(take).astype(jnp.int32))
 
             carry, ep, active, nxt = jax.lax.cond(fin.any(), refill, lambda a: a, (carry, ep, active, nxt))
@@ -349,7 +349,20 @@ def make_batch_runner(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: n
         st = jax.lax.while_loop(lambda st: st[2].any(), loop_body, st)
         return jax.tree.map(lambda o: o[:N], st[4])
 
-    return jax.jit(run)
+    if mesh is None:
+        return jax.jit(run)
+    from jax.sharding import PartitionSpec  # noqa: PLC0415
+
+    axis = mesh.axis_names[0]
+    sharded = jax.jit(jax.shard_map(run, mesh=mesh, in_specs=PartitionSpec(axis),
+                                    out_specs=PartitionSpec(axis), check_vma=False))
+
+    def run_on_mesh(keys):
+        if keys.shape[0] % n_dev:
+            raise ValueError(f"{keys.shape[0]} keys: a multiple of the {n_dev} devices is needed")
+        return sharded(keys)
+
+    return run_on_mesh
 
 
 def episode_dicts(batch: EpisodeBatch, seeds, arrive_threshold: float, route_length_m: float,
