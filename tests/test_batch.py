@@ -43,6 +43,29 @@ def _cli(tmp_path, *args, devices=2):
     return json.loads(out.read_text()), out
 
 
+def test_batch_runner_refills_slots_with_run_irsims_keys():
+    """Five DWA episodes of the small world through two slots (ended episodes' slots take the next
+    seed): run_irsim's per-episode keys, every seed the same episode (a static world with a fixed
+    start), to the goal and clear of obstacles."""
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from mfneupan_jax import sim
+
+    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base=None):
+        cfg = OmegaConf.to_container(compose(config_name="run_batch", overrides=["planner=dwa"]),
+                                     resolve=True)
+    world = sim.resolve_world("small", ROOT / "configs" / "worlds")
+    rep = _run_batch_module().run(world, None, "dwa", cfg["planner"], cfg["robot"], [0, 1, 2, 3, 4],
+                                  2, 120, 0.1, devices=1, progress_bar=False, chunk=6)
+    eps = rep["episodes"]
+    assert [e["seed"] for e in eps] == [0, 1, 2, 3, 4] and rep["summary"]["episodes"] == 5
+    assert all(set(e) == _IRSIM_KEYS | {"rvo_overflow_steps"} for e in eps)
+    assert all(e["success"] and e["min_clearance_m"] > 0.5 for e in eps), eps
+    assert len({e["steps"] for e in eps}) == 1
+
+
+@pytest.mark.slow  # two compilations of the batched episode
 def test_run_batch_sharded_over_two_devices_equals_one_device(tmp_path):
     """Five episodes of the small world through two slots (slots refill), each of two forced host
     devices running its share of the queue (shard_map), are the episodes of one device; the JSON

@@ -118,6 +118,7 @@ def test_constraints_pin_every_dependency():
     assert sim.constraints_mismatch({"jax": pins["jax"], "numpy": "0.0"}) == {"numpy": ["0.0", pins["numpy"]]}
 
 
+@pytest.mark.slow  # four run_irsim processes; the launcher config composes in the default set
 def test_joblib_multirun_gives_the_sequential_runs(tmp_path):
     """configs/hydra/launcher/local.yaml: a 2-job sweep in two joblib processes writes the same
     episodes and summaries as the same sweep run one job after the other (timings aside)."""

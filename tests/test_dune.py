@@ -184,6 +184,7 @@ def test_config_validation():
         from_dict(DuneTrainConfig, {"stpes": 10})
 
 
+@pytest.mark.slow  # a hydra multirun of train_dune per robot; test_dune covers training itself
 def test_train_script_tiny_multirun(tmp_path):
     """One tiny training per robot preset through hydra, launched from an unrelated cwd."""
     robots = sorted(p.stem for p in (REPO / "configs" / "robot").glob("*.yaml"))

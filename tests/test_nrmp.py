@@ -406,19 +406,48 @@ def test_gradients_match_finite_differences_float64():
             np.testing.assert_allclose(float(gw.q_s[j]), float(fd), rtol=1e-4, atol=1e-6, err_msg=f"q_s[{j}]")
             fd = (f(w0, pb.s0 + e) - f(w0, pb.s0 - e)) / (2 * h)
             np.testing.assert_allclose(float(gs0[j]), float(fd), rtol=1e-4, atol=1e-6, err_msg=f"s0[{j}]")
-        # stage_loop="while": the loop on constants, the gradient from the accepted KKT point
-        # (implicit differentiation) is the same derivative
-        wcfg = dataclasses.replace(CFG, stage_loop="while")
 
-        def loss_w(w, s0):
-            sol = nrmp.solve(wcfg, w, pb._replace(s0=s0))
-            return jnp.sum(probe_u * sol.u) + jnp.sum(probe_d * sol.d)
 
-        gw_w, gs0_w = jax.jit(jax.grad(loss_w, argnums=(0, 1)))(w0, pb.s0)
+@pytest.mark.slow  # three float64/batched gradient compilations; the planner's rollouts differentiate it by default
+def test_while_stage_loop_gradients_are_the_scans(reference_set):
+    """Reverse mode through ``stage_loop="while"`` (the loop on constants, a custom JVP on the
+    returned KKT point) gives the scan's gradient: float64 to 1e-7 on a polished instance (the
+    scan's matches finite differences, test_gradients_match_finite_differences_float64), and
+    batched in float32 on the reference instances."""
+    wcfg = dataclasses.replace(CFG, stage_loop="while")
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(31)
+        pb = _nan_padded(to_jax(make_instance(rng, CFG, "obstacles"), jnp.float64))
+        probe_u = jnp.asarray(rng.normal(size=(CFG.horizon, 2)))
+        probe_d = jnp.asarray(rng.normal(size=(CFG.horizon,)))
+        w0 = nrmp.NRMPWeights(*(jnp.asarray(v, jnp.float64) for v in WEIGHTS))._replace(
+            q_s=jnp.asarray([0.4, 0.4, 0.4]))
+
+        def loss(cfg):
+            def f(w, s0):
+                sol = nrmp.solve(cfg, w, pb._replace(s0=s0))
+                return jnp.sum(probe_u * sol.u) + jnp.sum(probe_d * sol.d)
+            return jax.jit(jax.grad(f, argnums=(0, 1)))(w0, pb.s0)
+
+        (gw, gs0), (gw_w, gs0_w) = loss(CFG), loss(wcfg)
         for name in ("rho_1", "eta", "d_max", "bk", "p_u", "q_s"):
             np.testing.assert_allclose(np.asarray(getattr(gw_w, name)), np.asarray(getattr(gw, name)),
                                        rtol=1e-7, atol=1e-10, err_msg=f"while {name}")
         np.testing.assert_allclose(np.asarray(gs0_w), np.asarray(gs0), rtol=1e-7, atol=1e-10)
+    _, pbs, _ = reference_set
+    batch = stack(pbs)
+    probe = jnp.asarray(np.random.default_rng(5).normal(size=(CFG.horizon, 2)), jnp.float32)
+
+    def grads(cfg):
+        f = lambda w, pb: jnp.sum(probe * nrmp.solve(cfg, w, pb).u)  # noqa: E731
+        return jax.jit(jax.vmap(jax.grad(f), in_axes=(None, 0)))(WEIGHTS, batch)
+
+    g_scan, g_loop = grads(CFG), grads(wcfg)
+    polished = np.asarray(vsolve(CFG, WEIGHTS, batch).stats.polished)
+    assert polished.sum() >= 20
+    for name in ("rho_1", "eta", "d_max", "q_s", "p_u"):
+        a, b = np.asarray(getattr(g_scan, name))[polished], np.asarray(getattr(g_loop, name))[polished]
+        np.testing.assert_allclose(b, a, rtol=2e-3, atol=1e-4 * max(1.0, np.abs(a).max()), err_msg=name)
 
 
 def test_polish_active_set_is_linearly_independent():
@@ -459,7 +488,7 @@ def test_polish_succeeds_on_degenerate_accel_instances():
 def test_while_stage_loop_equals_the_scan(reference_set):
     """``stage_loop="while"`` runs the same stages as the scan and stops at the exit: the same
     solutions unbatched and under vmap (where the batch stops once every element has exited),
-    and its reverse-mode gradient (implicit, from the KKT point) is the scan's."""
+    (its gradients: test_while_stage_loop_gradients_are_the_scans)."""
     _, pbs, _ = reference_set
     wcfg = dataclasses.replace(CFG, stage_loop="while")
     batch = stack(pbs)
@@ -470,20 +499,6 @@ def test_while_stage_loop_equals_the_scan(reference_set):
     np.testing.assert_allclose(np.asarray(one.u), np.asarray(scan.u[0]), atol=5e-4)
     with pytest.raises(ValueError, match="stage_loop"):
         dataclasses.replace(CFG, stage_loop="fori")
-    # reverse mode through the while loop: the implicit derivative of the accepted KKT point,
-    # the scan's gradient (which is through the same KKT solve), batched
-    probe = jnp.asarray(np.random.default_rng(5).normal(size=(CFG.horizon, 2)), jnp.float32)
-
-    def grads(cfg):
-        f = lambda w, pb: jnp.sum(probe * nrmp.solve(cfg, w, pb).u)  # noqa: E731
-        return jax.jit(jax.vmap(jax.grad(f), in_axes=(None, 0)))(WEIGHTS, batch)
-
-    g_scan, g_loop = grads(CFG), grads(wcfg)
-    polished = np.asarray(scan.stats.polished)
-    assert polished.sum() >= 20
-    for name in ("rho_1", "eta", "d_max", "q_s", "p_u"):
-        a, b = np.asarray(getattr(g_scan, name))[polished], np.asarray(getattr(g_loop, name))[polished]
-        np.testing.assert_allclose(b, a, rtol=2e-3, atol=1e-4 * max(1.0, np.abs(a).max()), err_msg=name)
 
 
 def test_standard_form_is_the_same_qp():

@@ -229,6 +229,7 @@ def test_bad_values_fail_with_one_line(tmp_path, args, key):
     assert last.startswith("error: ") and key in last and "Traceback" not in res.stderr
 
 
+@pytest.mark.slow  # a paper_tables run; its table and cell logic is tested without it
 def test_paper_tables_end_to_end(tmp_path):
     out = tmp_path / "out"
     # Table III with two of its planners (the cheapest to compile; Table I's planners are the
