@@ -2,7 +2,9 @@
 and their registry (:mod:`~mfneupan_jax.sim.controllers`), the episode loop
 (:mod:`~mfneupan_jax.sim.episodes`), its metrics (:mod:`~mfneupan_jax.sim.metrics`) and result
 statistics (:mod:`~mfneupan_jax.sim.stats`); batched MJX rollouts
-(:mod:`~mfneupan_jax.sim.mjx_env`) are imported on their own.
+(:mod:`~mfneupan_jax.sim.mjx_env`, the tuner's scenes) and the batch engine (IR-SIM world YAMLs as
+JAX scenes, :mod:`~mfneupan_jax.sim.worlds`, run batched by :mod:`~mfneupan_jax.sim.mjx_world`)
+are imported on their own.
 
 IR-SIM and MuJoCo themselves are imported only when an env is built.
 """

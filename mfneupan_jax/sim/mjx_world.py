@@ -1,10 +1,11 @@
 """Batched closed-loop episodes of an IR-SIM world YAML in MJX (the batch engine).
 
 :func:`make_batch_runner` builds, from a :class:`mfneupan_jax.sim.worlds.WorldSpec`, a planner
-and a route, one jitted function ``keys (B, 2) -> EpisodeBatch`` that runs ``B`` episodes side
-by side (``vmap``), each a ``lax.while_loop`` of control steps that stops when every episode of
-the batch has ended. A step does what :func:`mfneupan_jax.sim.episodes.run_episode` does in
-IR-SIM, in the same order:
+and a route, one jitted function ``keys (N, 2) -> EpisodeBatch`` that runs the ``N`` episodes
+through ``slots`` slots side by side (``vmap``) in one ``lax.while_loop``: a slot whose episode
+has ended takes the next key, until the queue is empty (``mesh``: each local device runs its share
+of the keys on its own, ``shard_map``). A step of a slot does what
+:func:`mfneupan_jax.sim.episodes.run_episode` does in IR-SIM, in the same order:
 
 1. end the episode when the robot collided in a world whose collision mode stops it, or when its
    centre is within ``arrive_threshold`` of the route end;

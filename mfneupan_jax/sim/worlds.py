@@ -72,8 +72,8 @@ import yaml
 
 __all__ = [
     "LidarSpec", "ObjectSpec", "WorldSpec", "Scene", "ObstacleState", "load_world", "spec_from_dict",
-    "sample_scene", "world_shapes", "step_obstacles", "lidar_scan", "robot_clearance",
-    "shape_clearance", "ray_cast",
+    "sample_scene", "init_obstacles", "obstacle_arrays", "outlines", "world_shapes", "step_obstacles",
+    "lidar_scan", "robot_clearance", "shape_clearance", "ray_cast",
 ]
 
 _COLLISION_MODES = ("stop", "unobstructed_obstacles", "unobstructed")
