@@ -211,26 +211,13 @@ def main(cfg: DictConfig) -> dict:
                  int(raw["max_steps"]), float(raw["arrive_threshold"]), raw["devices"], record,
                  bool(raw["progress_bar"]), int(raw["chunk"]))
     report["settings"] = _settings(raw, world, raw["route"] and _abs(raw["route"]), name, seeds, planner_cfg)
-    if raw["plot"]:
-        from mfneupan_jax.plots import episodes_figure  # noqa: PLC0415
-        episodes_figure(report, title=f"{sim.world_tag(world)} / {name} (MJX)").savefig(out.with_suffix(".png"), dpi=110)
-    if not raw["record_trajectory"]:
-        for ep in report["episodes"]:
-            for k in ("trajectory", "route", "obstacles"):
-                ep.pop(k, None)
-    out.write_text(json.dumps(report, indent=1))
-    header, rows = sim.table_rows(report)
-    with open(out.with_suffix(".csv"), "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(header)
-        w.writerows(rows)
-    print(sim.format_table(report))
+    written = sim.write_report(report, out, f"{sim.world_tag(world)} / {name} (MJX)", bool(raw["plot"]),
+                               bool(raw["record_trajectory"]))
     t = report["timing"]
     if t["scene_steps_per_s"] is not None:
         print(f"{t['scene_steps_per_s']:.0f} scene-steps/s on {t['devices']} device(s) after the first "
               f"chunk ({t['first_chunk_s']:.1f} s, with compilation)")
-    extra = f", {out.with_suffix('.png')}" if raw["plot"] else ""
-    print(f"wrote {out}, {out.with_suffix('.csv')}{extra}")
+    print("wrote " + ", ".join(map(str, written)))
     return report["summary"]
 
 

@@ -22,8 +22,6 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
-import csv  # noqa: E402
-import json  # noqa: E402
 import logging  # noqa: E402
 import pathlib  # noqa: E402
 import platform  # noqa: E402
@@ -148,23 +146,9 @@ def main(cfg: DictConfig) -> dict:
         "xla_flags": os.environ.get("XLA_FLAGS"),
         "step_ms": "wall time of controller.act() per step (includes jit compile on the first call)",
     }
-    if raw["plot"]:
-        from mfneupan_jax.plots import episodes_figure  # noqa: PLC0415
-
-        episodes_figure(report, title=f"{world_tag} / {name}").savefig(out.with_suffix(".png"), dpi=110)
-    if not raw["record_trajectory"]:  # recorded for the plot only
-        for ep in report["episodes"]:
-            for k in ("trajectory", "route", "obstacles"):
-                ep.pop(k, None)
-    out.write_text(json.dumps(report, indent=1))
-    header, rows = sim.table_rows(report)
-    with open(out.with_suffix(".csv"), "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(header)
-        w.writerows(rows)
-    print(sim.format_table(report))
-    extra = f", {out.with_suffix('.png')}" if raw["plot"] else ""
-    print(f"wrote {out}, {out.with_suffix('.csv')}{extra}")
+    written = sim.write_report(report, out, f"{world_tag} / {name}", bool(raw["plot"]),
+                               bool(raw["record_trajectory"]))
+    print("wrote " + ", ".join(map(str, written)))
     return report["summary"]
 
 

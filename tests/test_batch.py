@@ -32,6 +32,22 @@ def _run_batch_module():
     return mod
 
 
+def _dwa_small_world():
+    """run_batch.run in this process (one device): five DWA episodes of the small world through
+    two slots, 120 steps at most, chunks of six."""
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from mfneupan_jax import sim
+
+    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base=None):
+        cfg = OmegaConf.to_container(compose(config_name="run_batch", overrides=["planner=dwa"]),
+                                     resolve=True)
+    world = sim.resolve_world("small", ROOT / "configs" / "worlds")
+    return _run_batch_module().run(world, None, "dwa", cfg["planner"], cfg["robot"], [0, 1, 2, 3, 4],
+                                   2, 120, 0.1, devices=1, progress_bar=False, chunk=6)
+
+
 def _cli(tmp_path, *args, devices=2):
     env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices} "
            "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"}
@@ -47,17 +63,7 @@ def test_batch_runner_refills_slots_with_run_irsims_keys():
     """Five DWA episodes of the small world through two slots (ended episodes' slots take the next
     seed): run_irsim's per-episode keys, every seed the same episode (a static world with a fixed
     start), to the goal and clear of obstacles."""
-    from hydra import compose, initialize_config_dir
-    from omegaconf import OmegaConf
-
-    from mfneupan_jax import sim
-
-    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base=None):
-        cfg = OmegaConf.to_container(compose(config_name="run_batch", overrides=["planner=dwa"]),
-                                     resolve=True)
-    world = sim.resolve_world("small", ROOT / "configs" / "worlds")
-    rep = _run_batch_module().run(world, None, "dwa", cfg["planner"], cfg["robot"], [0, 1, 2, 3, 4],
-                                  2, 120, 0.1, devices=1, progress_bar=False, chunk=6)
+    rep = _dwa_small_world()
     eps = rep["episodes"]
     assert [e["seed"] for e in eps] == [0, 1, 2, 3, 4] and rep["summary"]["episodes"] == 5
     assert all(set(e) == _IRSIM_KEYS | {"rvo_overflow_steps"} for e in eps)
@@ -83,17 +89,7 @@ def test_run_batch_sharded_over_two_devices_equals_one_device(tmp_path):
     assert len({e["steps"] for e in eps}) == 1
 
     # the same chunk on one device (this process)
-    from hydra import compose, initialize_config_dir
-    from omegaconf import OmegaConf
-
-    from mfneupan_jax import sim
-
-    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base=None):
-        cfg = OmegaConf.to_container(compose(config_name="run_batch", overrides=["planner=dwa"]),
-                                     resolve=True)
-    world = sim.resolve_world("small", ROOT / "configs" / "worlds")
-    one = _run_batch_module().run(world, None, "dwa", cfg["planner"], cfg["robot"], [0, 1, 2, 3, 4],
-                                  2, 120, 0.1, devices=1, progress_bar=False, chunk=6)
+    one = _dwa_small_world()
     assert one["timing"]["devices"] == 1
     for a, b in zip(one["episodes"], eps):
         assert a == b

@@ -38,7 +38,7 @@ from mfneupan_jax.sim.irsim_env import (
     with_lidar,
     world_tag,
 )
-from mfneupan_jax.sim.metrics import format_table, summarize, table_rows
+from mfneupan_jax.sim.metrics import format_table, summarize, table_rows, write_report
 
 __all__ = [
     "CONTROLLERS", "Controller", "ControlResult", "DWAController", "MfNeuPANController",
@@ -47,5 +47,5 @@ __all__ = [
     "ControllerSpec", "EpisodeSettings", "run_episode", "run_episodes",
     "Route", "build_route", "constraints_mismatch", "cpu_name", "load_route", "make_env",
     "resolve_world", "scan_to_world_points", "versions", "with_lidar", "world_tag",
-    "format_table", "summarize", "table_rows",
+    "format_table", "summarize", "table_rows", "write_report",
 ]

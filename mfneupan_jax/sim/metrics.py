@@ -13,7 +13,7 @@ import numpy as np
 
 from mfneupan_jax.sim.stats import wilson_interval
 
-__all__ = ["summarize", "table_rows", "format_table"]
+__all__ = ["summarize", "table_rows", "format_table", "write_report"]
 
 
 def _ms_stats(ms: Sequence[float]) -> tuple[float | None, float | None]:
@@ -140,3 +140,33 @@ def format_table(report: Mapping[str, Any]) -> str:
                          f"  {f(m['velocity_rmse_moving_mps_mean'], '{:.3f}'):>15}"
                          f"  {f(m['id_switches_total'], '{}'):>11}")
     return "\n".join(lines)
+
+
+def write_report(report: dict, out, title: str, plot: bool, record_trajectory: bool) -> list:
+    """Writes a run's ``report`` (``{"episodes", "summary", "settings", ...}``) as ``out`` (JSON),
+    its per-episode table beside it (``.csv``) and, with ``plot``, the paths figure (``.png``);
+    without ``record_trajectory`` the trajectories recorded for the plot are dropped from the
+    JSON. Prints the table; returns the paths written."""
+    import csv  # noqa: PLC0415
+    import json  # noqa: PLC0415
+    from pathlib import Path  # noqa: PLC0415
+
+    out = Path(out)
+    written = [out, out.with_suffix(".csv")]
+    if plot:
+        from mfneupan_jax.plots import episodes_figure  # noqa: PLC0415
+
+        episodes_figure(report, title=title).savefig(out.with_suffix(".png"), dpi=110)
+        written.append(out.with_suffix(".png"))
+    if not record_trajectory:  # recorded for the plot only
+        for ep in report["episodes"]:
+            for k in ("trajectory", "route", "obstacles"):
+                ep.pop(k, None)
+    out.write_text(json.dumps(report, indent=1))
+    header, rows = table_rows(report)
+    with open(out.with_suffix(".csv"), "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        w.writerows(rows)
+    print(format_table(report))
+    return written

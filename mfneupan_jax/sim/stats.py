@@ -79,6 +79,17 @@ def outcome(e: Mapping[str, Any]) -> str:
     return "success" if e["success"] else "collision" if e["collision"] else "timeout"
 
 
+def _counts(eps: Sequence[Mapping[str, Any]], confidence: float) -> dict[str, Any]:
+    """Success / collision / timeout counts of ``eps`` with Wilson intervals of the two rates."""
+    n = len(eps)
+    k_s = sum(bool(e["success"]) for e in eps)
+    k_c = sum(bool(e["collision"]) for e in eps)
+    return {"episodes": n, "success": k_s, "collision": k_c,
+            "timeout": sum(outcome(e) == "timeout" for e in eps),
+            "success_rate_ci": wilson_interval(k_s, n, confidence),
+            "collision_rate_ci": wilson_interval(k_c, n, confidence)}
+
+
 def compare_episodes(
     a: Sequence[Mapping[str, Any]],
     b: Sequence[Mapping[str, Any]],
@@ -120,13 +131,7 @@ def compare_episodes(
         raise ValueError("compare_episodes: the two runs share no seed")
 
     def counts(E):
-        n = len(seeds)
-        k_s = sum(bool(E[s]["success"]) for s in seeds)
-        k_c = sum(bool(E[s]["collision"]) for s in seeds)
-        return {"episodes": n, "success": k_s, "collision": k_c,
-                "timeout": sum(outcome(E[s]) == "timeout" for s in seeds),
-                "success_rate_ci": wilson_interval(k_s, n, confidence),
-                "collision_rate_ci": wilson_interval(k_c, n, confidence)}
+        return _counts([E[s] for s in seeds], confidence)
 
     def discordant(key):
         only_a = [s for s in seeds if A[s][key] and not B[s][key]]
@@ -192,18 +197,9 @@ def compare_unpaired(
     path length of the successes, ``b / a - 1`` with a bootstrap interval (each run resampled on
     its own). Same keys as :func:`compare_episodes` where they mean the same (``a``, ``b``,
     ``success_p_value``, ``collision_p_value``, ``path``), with ``paired: False``."""
-    def counts(E):
-        n = len(E)
-        if n == 0:
-            raise ValueError("compare_unpaired: a run without episodes")
-        k_s = sum(bool(e["success"]) for e in E)
-        k_c = sum(bool(e["collision"]) for e in E)
-        return {"episodes": n, "success": k_s, "collision": k_c,
-                "timeout": sum(outcome(e) == "timeout" for e in E),
-                "success_rate_ci": wilson_interval(k_s, n, confidence),
-                "collision_rate_ci": wilson_interval(k_c, n, confidence)}
-
-    ca, cb = counts(a), counts(b)
+    if not a or not b:
+        raise ValueError("compare_unpaired: a run without episodes")
+    ca, cb = _counts(a, confidence), _counts(b, confidence)
     pa = np.asarray([float(e["path_length_m"]) for e in a if e["success"]])
     pb = np.asarray([float(e["path_length_m"]) for e in b if e["success"]])
     path: dict[str, Any] = {"successes_a": int(pa.size), "successes_b": int(pb.size),

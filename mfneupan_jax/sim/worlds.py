@@ -63,7 +63,7 @@ import dataclasses
 import math
 import os
 from pathlib import Path
-from typing import Any, NamedTuple, Sequence
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -764,8 +764,3 @@ def outlines(spec: WorldSpec, scene: Scene, state: ObstacleState | None = None) 
         xy = (poly[0] + r * np.stack([np.cos(ring), np.sin(ring)], 1)) if r > 0 else np.concatenate([poly, poly[:1]])
         out.append({"static": o.behavior == "static", "outline": np.round(xy, 3).tolist()})
     return out
-
-
-def stack(items: Sequence[Any]):
-    """Stacks pytrees along a new leading axis."""
-    return jax.tree.map(lambda *a: jnp.stack(a), *items)
