@@ -105,7 +105,7 @@ def run(world, route, name: str, planner_cfg: dict, robot_cfg: dict, seeds: list
         bar.set_postfix(ok=sum(e["success"] for e in episodes), coll=sum(e["collision"] for e in episodes))
     bar.close()
     if record_trajectory and episodes:
-        scene = worlds.sample_scene(jax.random.PRNGKey(episodes[0]["seed"]), spec)
+        scene = jax.jit(worlds.sample_scene, static_argnums=1)(jax.random.PRNGKey(episodes[0]["seed"]), spec)
         episodes[0]["obstacles"] = worlds.outlines(spec, scene)
     timing = {
         "first_chunk_s": compile_s,

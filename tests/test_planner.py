@@ -357,6 +357,31 @@ def test_vmap_over_a_batch_of_states(params):
     assert np.all(np.isfinite(np.asarray(batched.action)))
 
 
+@pytest.mark.slow  # two float64 compilations of the planner step
+def test_vmap_equals_single_steps_in_float64(params):
+    """In float64 the batched step is the unbatched one to 1e-5 per element (about 1e-12 here):
+    the float32 differences above (up to a few 1e-3 m/s at some elements) are the rounding of
+    batched matmuls, amplified by NRMP's weakly curved directions, not a batching error."""
+    with jax.enable_x64(True):
+        f64 = lambda tree: jax.tree.map(  # noqa: E731
+            lambda x: jnp.asarray(x, jnp.float64) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) else x, tree)
+        p64 = f64(params)
+        path = f64(pl.make_path(CFG, [[0, 0, 0], [10, 0, 0]]))
+        poses = jnp.asarray([[0.2 * i, 0.1 * (i - 8), 0.05 * i] for i in range(16)], jnp.float64)
+        states = jax.vmap(lambda p: pl.init_state(CFG, path, p))(poses)
+        pts = np.random.default_rng(0).uniform([2, -3], [7, 3], (60, 2))
+        P, M, V, W, S = _padded(pts)
+        args = (jnp.asarray(P, jnp.float64), jnp.asarray(M), jnp.asarray(V, jnp.float64),
+                jnp.asarray(W, jnp.float64), jnp.asarray(S))
+        step = lambda s, p: pl.step(p64, CFG, s, p, *args)  # noqa: E731
+        batched = jax.jit(jax.vmap(step))(states, poses)
+        single = jax.jit(step)
+        assert batched.action.dtype == jnp.float64
+        for i in range(16):
+            one = single(jax.tree.map(lambda x: x[i], states), poses[i])
+            np.testing.assert_allclose(np.asarray(batched.action[i]), np.asarray(one.action), atol=1e-5, rtol=0)
+
+
 def test_planner_config_group_and_strict_keys(dune, tmp_path):
     raw = yaml.safe_load((CONFIGS / "neupan.yaml").read_text())
     robot = yaml.safe_load((CONFIGS.parent / "robot" / "diff.yaml").read_text())

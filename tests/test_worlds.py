@@ -19,6 +19,13 @@ ANCHORS = ROOT.parent / "shared" / "anchors" / "irsim_worlds"
 WORLDS = sorted(ANCHORS.glob("*/env.yaml")) + sorted((ROOT / "configs" / "worlds").glob("*.yaml"))
 
 
+# Jitted once per world (the spec is static): run eagerly, each call compiles its inner loops anew.
+sample_scene = jax.jit(worlds.sample_scene, static_argnums=1)
+lidar_scan = jax.jit(worlds.lidar_scan, static_argnums=0)
+robot_clearance = jax.jit(worlds.robot_clearance, static_argnums=0)
+step_obstacles = jax.jit(worlds.step_obstacles, static_argnums=0)
+
+
 def _poly(vertices, r):
     v = np.asarray(vertices, np.float64)
     return Point(v[0]).buffer(float(r), 256) if r > 0 else Polygon(v)
@@ -40,7 +47,7 @@ def test_dyna_non_obs_as_the_yaml_says():
     assert all(o.behavior == "rvo" and o.kinematics == "omni" and o.wander for o in spec.objects)
     assert spec.objects[0].vmax == (1.0, 1.0) and spec.objects[0].factor == 0.5
     assert spec.lidar.number == 100 and spec.lidar.range_max == 10.0
-    scene = worlds.sample_scene(jax.random.PRNGKey(3), spec)
+    scene = sample_scene(jax.random.PRNGKey(3), spec)
     np.testing.assert_allclose(np.asarray(scene.radius[:3]), [0.0, 1.5, 1.0])
     lo, hi = np.array([5, 15]), np.array([45, 35])
     pos = np.asarray(scene.pose[:, :2])
@@ -50,7 +57,7 @@ def test_dyna_non_obs_as_the_yaml_says():
     # a random polygon: 4-10 distinct vertices with its average radius in 0.5-1.5 m
     v = np.unique(np.round(np.asarray(scene.local[5]), 6), axis=0)
     assert 4 <= len(v) <= 10 and 0.25 < np.mean(np.linalg.norm(v, axis=1)) < 2.5
-    other = worlds.sample_scene(jax.random.PRNGKey(4), spec)
+    other = sample_scene(jax.random.PRNGKey(4), spec)
     assert not np.allclose(np.asarray(other.pose), np.asarray(scene.pose))
 
 
@@ -167,36 +174,37 @@ def test_rvo_choice_matches_irsim():
     assert checked_inside >= 3  # cones in the way, not only free desired velocities
 
 
-def _two_movers(behavior: str, mode: str = "unobstructed"):
+def _head_on_pairs(behaviors, mode: str = "unobstructed"):
+    """Pairs of movers head on, one pair per behaviour, 40 m apart (out of each other's range):
+    the gap within each pair over 150 steps, and the last state."""
+    group = lambda b, y: {  # noqa: E731
+        "number": 2, "distribution": {"name": "manual"}, "kinematics": {"name": "omni"},
+        "state": [[-5, y, 0], [5, y + 0.05, 0]], "goal": [[5, y, 0], [-5, y, 0]],
+        "shape": {"name": "circle", "radius": 0.5}, "behavior": {"name": b, "vxmax": 1.0, "vymax": 1.0},
+        "vel_min": [-1, -1], "vel_max": [1, 1], "goal_threshold": 0.3}
     doc = {
         "world": {"step_time": 0.1, "collision_mode": mode},
         "robot": [{"shape": {"name": "rectangle", "length": 1.6, "width": 2.0}, "state": [0, -30, 0],
                    "sensors": [{"type": "lidar2d"}]}],
-        "obstacle": [{"number": 2, "distribution": {"name": "manual"}, "kinematics": {"name": "omni"},
-                      "state": [[-5, 0, 0], [5, 0.05, 0]], "goal": [[5, 0, 0], [-5, 0, 0]],
-                      "shape": {"name": "circle", "radius": 0.5},
-                      "behavior": {"name": behavior, "vxmax": 1.0, "vymax": 1.0},
-                      "vel_min": [-1, -1], "vel_max": [1, 1], "goal_threshold": 0.3}],
+        "obstacle": [group(b, 40.0 * i) for i, b in enumerate(behaviors)],
     }
-    spec = worlds.spec_from_dict(doc, "two_movers")
-    scene = worlds.sample_scene(jax.random.PRNGKey(0), spec)
-    step = jax.jit(lambda s: worlds.step_obstacles(spec, scene, s, jnp.array([0.0, -30.0, 0.0]),
-                                                   jnp.zeros(2)))
+    spec = worlds.spec_from_dict(doc, "head_on_pairs")
+    scene = sample_scene(jax.random.PRNGKey(0), spec)
     st = worlds.init_obstacles(scene)
     gaps = []
     for _ in range(150):
-        st = step(st)
-        gaps.append(float(jnp.linalg.norm(st.pose[0, :2] - st.pose[1, :2])))
-    return np.array(gaps), st
+        st = step_obstacles(spec, scene, st, jnp.array([0.0, -30.0, 0.0]), jnp.zeros(2))
+        xy = np.asarray(st.pose[:, :2])
+        gaps.append(np.linalg.norm(xy[0::2] - xy[1::2], axis=1))
+    return np.array(gaps).T, st
 
 
 def test_rvo_movers_avoid_each_other_and_dash_movers_do_not():
-    gaps, st = _two_movers("rvo")
+    (gaps, gaps_dash), st = _head_on_pairs(("rvo", "dash"))
     assert gaps.min() > 1.0  # two radii: they never touch
     assert np.linalg.norm(np.asarray(st.pose[0, :2]) - [5, 0]) < 1.5  # and still get there
-    gaps_dash, _ = _two_movers("dash")
     assert gaps_dash.min() < 0.2  # head on, straight through each other
-    gaps_stop, st = _two_movers("dash", "stop")  # collision_mode stop: they freeze on contact
+    (gaps_stop,), st = _head_on_pairs(("dash",), "stop")  # collision_mode stop: they freeze on contact
     assert bool(st.stopped.all()) and 0.8 < gaps_stop[-1] <= 1.0 and np.ptp(gaps_stop[-20:]) == 0
 
 
@@ -211,18 +219,18 @@ def test_lidar_and_clearance_match_irsim_on_its_worlds():
         env = irsim_env.make_env(path, 0)
         try:
             spec = worlds.load_world(path, circle_segments=64)
-            scene = worlds.sample_scene(jax.random.PRNGKey(0), spec)
+            scene = sample_scene(jax.random.PRNGKey(0), spec)
             st = worlds.init_obstacles(scene)
             shapes, radius = worlds.obstacle_arrays(scene, st)
             for pose in poses:
                 env.robot.set_state(list(pose))
                 env.robot.sensors[0].step(env.robot.state[0:3])
                 _, pts, _, _ = irsim_env._observe(env)
-                got, hit, _, _ = worlds.lidar_scan(spec, jnp.asarray(pose, jnp.float32), shapes, radius, st.vel)
+                got, hit, _, _ = lidar_scan(spec, jnp.asarray(pose, jnp.float32), shapes, radius, st.vel)
                 got = np.asarray(got)[np.asarray(hit)]
                 assert got.shape == pts.shape and len(pts) > 5
                 np.testing.assert_allclose(got, pts, atol=2e-5)
-                clr = float(jnp.min(worlds.robot_clearance(spec, jnp.asarray(pose, jnp.float32), shapes, radius)))
+                clr = float(jnp.min(robot_clearance(spec, jnp.asarray(pose, jnp.float32), shapes, radius)))
                 assert max(clr, 0.0) == pytest.approx(irsim_env._clearance(env), abs=1e-4)
         finally:
             env.end(0)
@@ -230,10 +238,10 @@ def test_lidar_and_clearance_match_irsim_on_its_worlds():
 
 def test_wanderers_draw_new_goals_in_their_range():
     spec = worlds.load_world(ANCHORS / "dyna_non_obs" / "env.yaml")
-    scene = worlds.sample_scene(jax.random.PRNGKey(0), spec)
+    scene = sample_scene(jax.random.PRNGKey(0), spec)
     st = worlds.init_obstacles(scene)
     st = st._replace(pose=st.pose.at[:, :2].set(st.goal))  # every mover at its goal
-    new = worlds.step_obstacles(spec, scene, st, jnp.array([-1.0, 25.0, 0.0]), jnp.zeros(2))
+    new = step_obstacles(spec, scene, st, jnp.array([-1.0, 25.0, 0.0]), jnp.zeros(2))
     g = np.asarray(new.goal)
     assert not np.allclose(g, np.asarray(st.goal))
     assert np.all(g >= [5, 15]) and np.all(g <= [45, 35])
