@@ -97,10 +97,13 @@ def test_run_batch_sharded_over_two_devices_equals_one_device(tmp_path):
 
 @pytest.mark.slow
 def test_run_batch_neupan_drives_the_small_world_as_in_irsim(tmp_path):
-    """planner=neupan in MJX on the small world: the episode of tests/test_irsim.py (7.9-9.0 m,
-    clear of obstacles)."""
-    report, _ = _cli(tmp_path, "world=small", "planner=neupan", "episodes=2", "batch=2", "max_steps=60",
-                     "plot=false", devices=1)
+    """planner=neupan in MJX on the small world, 8 slots on each of two host devices (a run that
+    stalled before the entry point gave XLA's intra-op pool more threads than devices: each
+    device's batched Cholesky waited for pool threads the other programs held): the episode of
+    tests/test_irsim.py (7.9-9.0 m, clear of obstacles)."""
+    report, _ = _cli(tmp_path, "world=small", "planner=neupan", "episodes=16", "batch=16", "max_steps=60",
+                     "plot=false", devices=2)
+    assert report["timing"]["devices"] == 2 and len(report["episodes"]) == 16
     for e in report["episodes"]:
         assert e["success"] and not e["collision"]
         assert 7.9 < e["path_length_m"] < 9.0 and e["min_clearance_m"] > 1.0
