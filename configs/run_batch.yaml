@@ -19,8 +19,8 @@ batch: 32              # episodes side by side (slots; an ended episode's slot t
 chunk: 128             # episodes per compiled call (equal chunks; one progress-bar step each)
 max_steps: 1000        # steps before an episode is a timeout
 arrive_threshold: 0.1  # success radius around the route end (m), as run_irsim.yaml
-devices: null          # local devices the chunk's queue is split over (null: all; a CPU host
-                       # has one unless MFNEUPAN_SHARD_DEVICES=N, see eval/run_batch.py)
+devices: null          # local devices the chunk's queue is split over (null: all that divide
+                       # batch; a CPU host has one per core, MFNEUPAN_SHARD_DEVICES=N for N)
 out: null              # JSON path; default <hydra run dir>/batch_<world>_<planner>.json (+ .csv, .png)
 plot: true             # PNG next to the JSON: robot paths and path length per seed, by outcome
 record_trajectory: false  # poses, route and start obstacles per episode in the JSON

@@ -25,7 +25,7 @@ if os.environ.get("MFNEUPAN_SHARD_DEVICES", "2") != "0":
                                "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # Each host device's program runs on a thread of XLA's intra-op pool (one thread per core), and
-# batched LAPACK calls (the planner's Cholesky) wait there for sub-tasks queued on the same pool:
+# batched LAPACK calls (NRMP's Cholesky) wait there for sub-tasks queued on the same pool:
 # with as many devices as cores every thread waits and the run stalls. More threads than devices.
 _m = re.search(r"xla_force_host_platform_device_count=(\d+)", os.environ.get("XLA_FLAGS", ""))
 if _m and int(_m.group(1)) > 1:

@@ -12,10 +12,9 @@ The same world YAMLs, planner configs, episode rules and per-episode JSON keys a
 different scene in each simulator). Episodes run ``batch`` at a time (a slot whose episode ends
 takes the next seed), about ``chunk`` per compiled call (one progress-bar update each), each
 local device running its share of the chunk's queue on its own (``shard_map``). A CPU host
-has one device unless ``MFNEUPAN_SHARD_DEVICES=N`` asks for ``N`` host devices
-(``--xla_force_host_platform_device_count``, set below before jax is imported); with 8 slots per
-host device some runs stall (docs/batch_engine.md), so it is off by default. Relative paths are resolved against the directory you
-launched from.
+gets one device per core (``--xla_force_host_platform_device_count``, set below before jax is
+imported; ``MFNEUPAN_SHARD_DEVICES=N`` for ``N``, an explicit ``XLA_FLAGS`` wins). Relative paths
+are resolved against the directory you launched from.
 """
 
 from __future__ import annotations
@@ -25,12 +24,13 @@ import re
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 if "XLA_FLAGS" not in os.environ:
-    # MFNEUPAN_SHARD_DEVICES=N: N host CPU devices (off by default, see docs/batch_engine.md)
-    _n = int(os.environ.get("MFNEUPAN_SHARD_DEVICES", "1"))
+    # one host CPU device per core, each running its share of the episodes on its own thread
+    # (MFNEUPAN_SHARD_DEVICES=N: N devices; hosts with GPUs use those)
+    _n = int(os.environ.get("MFNEUPAN_SHARD_DEVICES", len(os.sched_getaffinity(0))))
     os.environ["XLA_FLAGS"] = ((f"--xla_force_host_platform_device_count={_n} " if _n > 1 else "")
                                + "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
 # Each host device's program runs on a thread of XLA's intra-op pool (one thread per core), and
-# batched LAPACK calls (the planner's Cholesky) wait there for sub-tasks queued on the same pool:
+# batched LAPACK calls (NRMP's Cholesky) wait there for sub-tasks queued on the same pool:
 # with as many devices as cores every thread waits and the run stalls. More threads than devices.
 _m = re.search(r"xla_force_host_platform_device_count=(\d+)", os.environ.get("XLA_FLAGS", ""))
 if _m and int(_m.group(1)) > 1:
@@ -80,7 +80,9 @@ def run(world, route, name: str, planner_cfg: dict, robot_cfg: dict, seeds: list
     full = sim.build_route(np.asarray(spec.robot_start, np.float64), goal, route)
     bp = mjx_world.batch_planner(name, planner_cfg, robot_cfg)
     devs = jax.local_devices()[: devices or None]
-    if batch % len(devs):
+    if devices is None:  # all local devices that the slots divide among evenly
+        devs = devs[: max(n for n in range(1, len(devs) + 1) if batch % n == 0)]
+    elif batch % len(devs):
         raise ValueError(f"batch={batch} must be a multiple of the {len(devs)} devices it is sharded over")
     mesh = Mesh(np.array(devs), ("batch",)) if len(devs) > 1 else None
     runner = mjx_world.make_batch_runner(spec, bp, full.waypoints, full.curve_style, full.min_radius,

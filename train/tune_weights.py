@@ -36,7 +36,7 @@ if "XLA_FLAGS" not in os.environ:
     os.environ["XLA_FLAGS"] = ((f"--xla_force_host_platform_device_count={_n} " if _n > 1 else "")
                                + "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
 # Each host device's program runs on a thread of XLA's intra-op pool (one thread per core), and
-# batched LAPACK calls (the planner's Cholesky) wait there for sub-tasks queued on the same pool:
+# batched LAPACK calls (NRMP's Cholesky) wait there for sub-tasks queued on the same pool:
 # with as many devices as cores every thread waits and the run stalls. More threads than devices.
 _m = re.search(r"xla_force_host_platform_device_count=(\d+)", os.environ.get("XLA_FLAGS", ""))
 if _m and int(_m.group(1)) > 1:
