@@ -178,6 +178,7 @@ def test_config_validation():
         MF.MultiFrameConfig(max_points=0)
 
 
+@pytest.mark.slow  # a benchmark's smoke run (the perception it times is tested above)
 def test_bench_perception_runs():
     r = MF.bench_perception(repeats=5, kind="scan")
     assert {"median", "p95"} <= set(r) and r["median"] > 0
@@ -278,6 +279,7 @@ def test_oracle_controller_feeds_true_velocities_and_registry():
         ctrl.mf.step(np.zeros(3), pts, true_velocities=vel[:-1])
 
 
+@pytest.mark.slow  # an evaluation-only comparison; compiles a full MfNeuPAN step and two perceptions
 def test_shadow_perception_watches_the_same_scans():
     """A shadow with the planner's own perception config reproduces the planner's estimates
     exactly; one with overrides runs on the same scans; bad overrides fail loudly."""

@@ -391,10 +391,11 @@ def test_gradients_match_finite_differences_float64():
             sol = nrmp.solve(CFG, w, pb._replace(s0=s0))
             return jnp.sum(probe_u * sol.u) + jnp.sum(probe_d * sol.d), sol.stats.polished
 
-        loss_jit = jax.jit(loss)
-        f = lambda w, s0: loss_jit(w, s0)[0]  # noqa: E731
-        (gw, gs0), _ = jax.jit(jax.grad(loss, argnums=(0, 1), has_aux=True))(w0, pb.s0)
-        assert bool(loss_jit(w0, pb.s0)[1])  # at the polished (active-set) solution
+        # one compiled program for the gradient and the finite differences' values
+        vg = jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True))
+        f = lambda w, s0: vg(w, s0)[0][0]  # noqa: E731
+        (_, polished), (gw, gs0) = vg(w0, pb.s0)
+        assert bool(polished)  # at the polished (active-set) solution
         h = 1e-5
         for name in ("rho_1", "eta", "d_max", "bk", "p_u"):
             v = getattr(w0, name)
