@@ -210,6 +210,7 @@ def test_rollout_follows_unicycle_kinematics_and_stays_finite(dune):
     assert np.asarray(rec.num_points).max() > 0
 
 
+@pytest.mark.slow  # two planner compilations; the tuner's run uses the fixed loop
 def test_fixed_pan_loop_equals_the_early_exit_loop(dune):
     base = P.PlannerConfig()
     path = P.make_path(base, np.array([[0, 0, 0], [10, 0, 0]]))

@@ -355,6 +355,7 @@ def test_warm_start_converges_at_least_as_well():
         assert res(warm) <= res(cold) + 1e-6
 
 
+@pytest.mark.slow  # two more batched compilations; the early exit itself is what the cvxpy tests solve with
 def test_early_exit_matches_the_full_budget(reference_set):
     """The early exit (a polished, fixed-point KKT solution ends the solve) returns the optimum
     the full iteration budget reaches, with fewer iterations; warm-started it exits after the
@@ -486,6 +487,7 @@ def test_polish_succeeds_on_degenerate_accel_instances():
         assert np.max(np.abs(np.asarray(sol.u[i]) - u)) <= 1e-2
 
 
+@pytest.mark.slow  # two more compilations; the planner's tests run the while loop
 def test_while_stage_loop_equals_the_scan(reference_set):
     """``stage_loop="while"`` runs the same stages as the scan and stops at the exit: the same
     solutions unbatched and under vmap (where the batch stops once every element has exited),
