@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import sys
 import time
 
@@ -24,12 +23,9 @@ if os.environ.get("MFNEUPAN_SHARD_DEVICES", "2") != "0":
                                f"{os.environ.get('MFNEUPAN_SHARD_DEVICES', '2')} "
                                "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
-# Each host device's program runs on a thread of XLA's intra-op pool (one thread per core), and
-# batched LAPACK calls (NRMP's Cholesky) wait there for sub-tasks queued on the same pool:
-# with as many devices as cores every thread waits and the run stalls. More threads than devices.
-_m = re.search(r"xla_force_host_platform_device_count=(\d+)", os.environ.get("XLA_FLAGS", ""))
-if _m and int(_m.group(1)) > 1:
-    os.environ.setdefault("NPROC", str((os.cpu_count() or 1) + int(_m.group(1))))
+from mfneupan_jax import cli  # noqa: E402 - XLA reads its flags at the first computation
+
+cli.host_device_pool()  # more XLA threads than forced host devices
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402

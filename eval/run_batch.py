@@ -20,7 +20,6 @@ are resolved against the directory you launched from.
 from __future__ import annotations
 
 import os
-import re
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 if "XLA_FLAGS" not in os.environ:
@@ -30,12 +29,9 @@ if "XLA_FLAGS" not in os.environ:
     _n = int(os.environ.get("MFNEUPAN_SHARD_DEVICES", _cores))
     os.environ["XLA_FLAGS"] = ((f"--xla_force_host_platform_device_count={_n} " if _n > 1 else "")
                                + "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
-# Each host device's program runs on a thread of XLA's intra-op pool (one thread per core), and
-# batched LAPACK calls (NRMP's Cholesky) wait there for sub-tasks queued on the same pool:
-# with as many devices as cores every thread waits and the run stalls. More threads than devices.
-_m = re.search(r"xla_force_host_platform_device_count=(\d+)", os.environ.get("XLA_FLAGS", ""))
-if _m and int(_m.group(1)) > 1:
-    os.environ.setdefault("NPROC", str((os.cpu_count() or 1) + int(_m.group(1))))
+from mfneupan_jax import cli  # noqa: E402 - XLA reads its flags at the first computation
+
+cli.host_device_pool()  # more XLA threads than forced host devices
 
 import csv  # noqa: E402
 import json  # noqa: E402
@@ -51,7 +47,6 @@ from hydra.utils import get_original_cwd  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from mfneupan_jax import cli  # noqa: E402
 from mfneupan_jax import sim  # noqa: E402
 
 log = logging.getLogger(__name__)

@@ -13,9 +13,10 @@ import functools
 import logging
 import os
 import pathlib
+import re
 import sys
 
-__all__ = ["setup", "cache_dir", "user_errors", "number", "UserError"]
+__all__ = ["setup", "cache_dir", "host_device_pool", "user_errors", "number", "UserError"]
 
 log = logging.getLogger(__name__)
 
@@ -32,6 +33,21 @@ def cache_dir() -> pathlib.Path | None:
         return None if env.strip().lower() in ("", "off", "0", "none") else pathlib.Path(env)
     base = os.environ.get("XDG_CACHE_HOME") or pathlib.Path.home() / ".cache"
     return pathlib.Path(base) / "mfneupan_jax" / "xla"
+
+
+def host_device_pool() -> None:
+    """Gives XLA's CPU intra-op pool more threads than the forced host devices (``NPROC``, the
+    pool's size, unless it is set).
+
+    Each host device's program (``--xla_force_host_platform_device_count``) runs on a thread of
+    that pool, one thread per core by default, and batched LAPACK calls (NRMP's Cholesky) wait
+    there for sub-tasks queued on the same pool: with as many devices as cores every thread waits
+    and the run stalls (docs/batch_engine.md). Call it before the first JAX computation (XLA reads
+    ``XLA_FLAGS`` and ``NPROC`` when it starts its CPU client, not at import).
+    """
+    m = re.search(r"xla_force_host_platform_device_count=(\d+)", os.environ.get("XLA_FLAGS", ""))
+    if m and int(m.group(1)) > 1:
+        os.environ.setdefault("NPROC", str((os.cpu_count() or 1) + int(m.group(1))))
 
 
 def setup(compilation_cache: bool = True) -> pathlib.Path | None:

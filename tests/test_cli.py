@@ -3,6 +3,7 @@ persistent compilation cache, and the route settings of the faithful NeuPAN base
 
 import importlib.util
 import json
+import os
 import pathlib
 import subprocess
 import sys
@@ -156,3 +157,18 @@ def test_slurm_launcher_config_composes():
                           "--cfg", "hydra", "-p", "hydra.launcher"], capture_output=True, text=True)
     assert res.returncode == 0, res.stderr[-2000:]
     assert "SlurmLauncher" in res.stdout and "cpus_per_task: 1" in res.stdout
+
+
+def test_host_device_pool_gives_xla_more_threads_than_devices(monkeypatch):
+    """Forced host devices get an intra-op pool of cores + devices threads (NPROC), so that a
+    device's batched LAPACK call finds a free thread for its sub-tasks; an explicit NPROC wins."""
+    monkeypatch.delenv("NPROC", raising=False)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
+    cli.host_device_pool()
+    assert "NPROC" not in os.environ  # one device: the pool as XLA sizes it
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=3 intra_op_parallelism_threads=1")
+    cli.host_device_pool()
+    assert os.environ["NPROC"] == str((os.cpu_count() or 1) + 3)
+    monkeypatch.setenv("NPROC", "7")
+    cli.host_device_pool()
+    assert os.environ["NPROC"] == "7"

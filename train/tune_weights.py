@@ -24,7 +24,6 @@ planner.weights.rho_1=...``, or merge the file into a planner config).
 from __future__ import annotations
 
 import os
-import re
 
 # One XLA/BLAS thread per device, set before jax/numpy are imported (see STACK_NOTES). The
 # rollouts are sharded over the local devices; a CPU host has one unless MFNEUPAN_SHARD_DEVICES=N
@@ -35,12 +34,9 @@ if "XLA_FLAGS" not in os.environ:
     _n = int(os.environ.get("MFNEUPAN_SHARD_DEVICES", "1"))
     os.environ["XLA_FLAGS"] = ((f"--xla_force_host_platform_device_count={_n} " if _n > 1 else "")
                                + "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
-# Each host device's program runs on a thread of XLA's intra-op pool (one thread per core), and
-# batched LAPACK calls (NRMP's Cholesky) wait there for sub-tasks queued on the same pool:
-# with as many devices as cores every thread waits and the run stalls. More threads than devices.
-_m = re.search(r"xla_force_host_platform_device_count=(\d+)", os.environ.get("XLA_FLAGS", ""))
-if _m and int(_m.group(1)) > 1:
-    os.environ.setdefault("NPROC", str((os.cpu_count() or 1) + int(_m.group(1))))
+from mfneupan_jax import cli  # noqa: E402 - XLA reads its flags at the first computation
+
+cli.host_device_pool()  # more XLA threads than forced host devices
 
 import csv  # noqa: E402
 import json  # noqa: E402
@@ -61,7 +57,6 @@ from tqdm import tqdm  # noqa: E402
 
 from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
 
-from mfneupan_jax import cli  # noqa: E402
 from mfneupan_jax.config import from_dict, to_dict  # noqa: E402
 from mfneupan_jax.multiframe import MfNeuPAN  # noqa: E402
 from mfneupan_jax.planner import Planner, make_path  # noqa: E402
