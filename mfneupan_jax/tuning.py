@@ -15,14 +15,23 @@ the derivative cut every 10 steps ``(-0.003, -0.003, -0.066)`` and the uncut one
 
     g = 1 / (2 n sigma) sum_{i=1..n} (L(theta + sigma eps_i) - L(theta - sigma eps_i)) eps_i
 
-evaluated on the same scenes for every pair (common random numbers). ``L_sigma`` is smooth
-even where ``L`` jumps, and ``g`` is an unbiased estimate of its gradient. The ``2 n`` perturbed
-weight sets and the scenes are one ``vmap`` of rollouts. ``g`` then drives an ``optax`` optimizer.
+With a batch of ``B`` scenes each scene ``b`` gets its own perturbations ``eps_ib``, and both
+members of a pair run on the same scene (common random numbers): the per-scene estimates ``g_b``
+are independent, so their spread gives the standard error of each component of
+``g = mean_b g_b`` (:attr:`TuneStep.grad_se`): a step whose components are within about two
+standard errors of zero is noise. ``L_sigma`` is smooth even where ``L`` jumps, and ``g`` is an
+unbiased estimate of its gradient. All ``(2 n + 1) B`` weight sets and scenes are one ``vmap`` of
+rollouts. ``g`` then drives an ``optax`` optimizer.
 
 The pathwise alternative (``gradient="pathwise"``) is ``jax.grad`` of the batch loss through the
 rollouts (the planner with ``pan_early_exit=False``), with truncated backpropagation
 (:func:`mfneupan_jax.sim.mjx_env.rollout`'s ``truncation``). It needs one rollout per scene
-instead of ``2 n + 1``, but it sees only how the loss bends between jumps.
+instead of ``2 n + 1``, but it sees only how the loss bends between jumps; its standard error
+comes from the per-scene gradients (:func:`per_scene_mean`).
+
+The derivative-free alternative (``gradient="cmaes"``) is CMA-ES from ``evosax``
+(:func:`cmaes`): each generation ``2 n`` candidate ``log w`` around the search mean, all on the
+same ``B`` scenes, ranked by their batch-mean loss.
 """
 
 from __future__ import annotations
@@ -35,7 +44,8 @@ import jax.numpy as jnp
 
 from mfneupan_jax.nrmp import NRMPWeights
 
-__all__ = ["TuneConfig", "TuneStep", "log_weights", "with_log_weights", "smoothed_gradient"]
+__all__ = ["TuneConfig", "TuneStep", "log_weights", "with_log_weights", "smoothed_gradient",
+           "per_scene_mean", "cmaes"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,9 +62,11 @@ class TuneConfig:
       eval_batch: held-out scenes scored before and after tuning.
       seed: scenes, perturbations and the held-out set derive from it.
       max_grad_norm: the estimate is clipped to this global norm before the optimizer.
-      gradient: ``smoothed`` (default, :func:`smoothed_gradient`) or ``pathwise`` (``jax.grad``
-        of the batch loss through the rollouts, truncated every ``truncation`` steps; cheap in
-        samples but blind to the jumps of the closed loop, see the module docstring).
+      gradient: the estimator: ``smoothed`` (default, :func:`smoothed_gradient`), ``pathwise``
+        (``jax.grad`` of the batch loss through the rollouts, truncated every ``truncation``
+        steps; cheap in samples but blind to the jumps of the closed loop, see the module
+        docstring) or ``cmaes`` (evosax's CMA-ES, ``2 pairs`` candidates a generation, initial
+        step ``sigma``; ``learning_rate`` and ``max_grad_norm`` are not used).
       truncation: steps between gradient cuts of the pathwise estimator (0: none).
     """
 
@@ -83,8 +95,8 @@ class TuneConfig:
         for name in ("iterations", "pairs", "batch", "eval_batch"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TuneConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if self.gradient not in ("smoothed", "pathwise"):
-            raise ValueError(f"TuneConfig.gradient must be smoothed or pathwise, got {self.gradient!r}")
+        if self.gradient not in ("smoothed", "pathwise", "cmaes"):
+            raise ValueError(f"TuneConfig.gradient must be smoothed, pathwise or cmaes, got {self.gradient!r}")
         if self.truncation < 0:
             raise ValueError(f"TuneConfig.truncation must be >= 0, got {self.truncation}")
         for name in ("learning_rate", "sigma", "max_grad_norm"):
@@ -97,7 +109,9 @@ class TuneStep(NamedTuple):
 
     loss: jax.Array  # () mean loss of the unperturbed weights on the batch
     grad: jax.Array  # (P,) estimate of d L_sigma / d log w
-    perturbed_losses: jax.Array  # (2n,) batch-mean losses, +eps_i then -eps_i
+    perturbed_losses: jax.Array  # (2n,) losses of the perturbed sets (batch means), +eps_i then -eps_i
+    grad_se: jax.Array  # (P,) standard error of each grad component (nan with one sample)
+    loss_se: jax.Array  # () standard error of loss over the scenes (nan with one scene)
 
 
 def log_weights(weights: NRMPWeights, names: Sequence[str]) -> jax.Array:
@@ -119,18 +133,57 @@ def with_log_weights(weights: NRMPWeights, names: Sequence[str], theta) -> NRMPW
     return weights._replace(**{n: jnp.exp(theta[i]) for i, n in enumerate(names)})
 
 
+def per_scene_mean(x, axis: int = 0):
+    """Mean of independent per-scene values along ``axis`` and its standard error
+    (``std / sqrt(B)`` with ``ddof=1``; nan for one scene)."""
+    n = x.shape[axis]
+    mean = jnp.mean(x, axis=axis)
+    if n < 2:
+        return mean, jnp.full_like(mean, jnp.nan)
+    return mean, jnp.std(x, axis=axis, ddof=1) / jnp.sqrt(n)
+
+
 def smoothed_gradient(
-    loss_fn: Callable[[jax.Array], jax.Array], theta, key, sigma: float, pairs: int
+    loss_fn: Callable[[jax.Array], jax.Array], theta, key, sigma: float, pairs: int,
+    scenes: int | None = None,
 ) -> TuneStep:
     """Antithetic estimate of the gradient of the Gaussian-smoothed ``loss_fn`` at ``theta``.
 
     Args:
-      loss_fn: ``(M, P) thetas -> (M,)`` losses (batched: all perturbations at once).
+      loss_fn: ``scenes=None``: ``(M, P) thetas -> (M,)`` losses (batched: all perturbations
+        at once); else ``(M, B, P) -> (M, B)``, row ``b`` of every set on scene ``b``.
       theta: ``(P,)``; key: PRNG key of the perturbations; sigma: smoothing scale; pairs: ``n``.
+      scenes: ``B``, the scenes of a batch; each has its own ``n`` perturbations (module doc).
     """
-    eps = jax.random.normal(key, (pairs, theta.shape[0]), theta.dtype)
-    thetas = jnp.concatenate([theta[None], theta[None] + sigma * eps, theta[None] - sigma * eps], 0)
-    losses = loss_fn(thetas)
-    plus, minus = losses[1 : 1 + pairs], losses[1 + pairs :]
-    grad = jnp.sum((plus - minus)[:, None] * eps, 0) / (2 * pairs * sigma)
-    return TuneStep(loss=losses[0], grad=grad, perturbed_losses=losses[1:])
+    B = 1 if scenes is None else int(scenes)
+    eps = jax.random.normal(key, (pairs, B, theta.shape[0]), theta.dtype)
+    base = jnp.broadcast_to(theta, (1, B) + theta.shape)
+    th = theta[None, None]
+    thetas = jnp.concatenate([base, th + sigma * eps, th - sigma * eps], 0)  # (2n+1, B, P)
+    if scenes is None:
+        losses = loss_fn(thetas[:, 0])[:, None]
+    else:
+        losses = loss_fn(thetas)
+    plus, minus = losses[1 : 1 + pairs], losses[1 + pairs :]  # (n, B)
+    samples = (plus - minus)[..., None] * eps / (2 * sigma)  # (n, B, P)
+    if scenes is None:  # pairs independent: the spread over pairs
+        grad, grad_se = per_scene_mean(samples[:, 0], 0)
+        loss_se = jnp.full((), jnp.nan, losses.dtype)
+    else:  # scenes independent, pairs of one scene not: the spread of the per-scene estimates
+        grad, grad_se = per_scene_mean(jnp.mean(samples, 0), 0)
+        loss_se = per_scene_mean(losses[0], 0)[1]
+    return TuneStep(loss=jnp.mean(losses[0]), grad=grad, perturbed_losses=jnp.mean(losses[1:], 1),
+                    grad_se=grad_se, loss_se=loss_se)
+
+
+def cmaes(theta, sigma: float, population: int):
+    """evosax's CMA-ES over ``log w``: ``(strategy, params)``; the search starts at ``theta``
+    with step ``sigma``. ``strategy.init(key, theta, params)``, ``ask``, ``tell`` (lower is
+    better), ``strategy.get_mean(state)``: evosax's API."""
+    from evosax.algorithms import CMA_ES  # noqa: PLC0415
+
+    if population < 2:
+        raise ValueError(f"CMA-ES needs a population of at least 2, got {population}")
+    strategy = CMA_ES(population_size=int(population), solution=jnp.asarray(theta))
+    params = strategy.default_params.replace(std_init=jnp.asarray(sigma, jnp.float32))
+    return strategy, params

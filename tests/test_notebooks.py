@@ -10,8 +10,9 @@ nbclient = pytest.importorskip("nbclient")
 NOTEBOOKS = sorted((pathlib.Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))
 
 
-# The quick start runs by default; the MJX notebook (about 100 s of compile) is in the slow set.
-_SLOW = {"02_mjx_rollouts.ipynb"}
+# The quick start runs by default; the MJX and tuning notebooks (1-3 min of compile each) are in
+# the slow set.
+_SLOW = {"02_mjx_rollouts.ipynb", "03_tuning.ipynb"}
 _CASES = [pytest.param(p, marks=pytest.mark.slow) if p.name in _SLOW else p for p in NOTEBOOKS]
 
 

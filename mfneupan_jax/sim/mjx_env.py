@@ -556,32 +556,61 @@ def rollout(
 
 @dataclasses.dataclass(frozen=True)
 class LossConfig:
-    """Weights of :func:`episode_loss` (see the module docstring)."""
+    """Weights of :func:`episode_loss` (see the module docstring).
+
+    Success first: a collision costs ``collision_weight`` times the softplus penalty at every
+    step from then on (the robot stands still after it), and not arriving costs the distance
+    still to go at every step (``progress_weight``); then time (an episode that arrives sooner
+    has less distance summed) and ``path_weight`` times the path driven over the route length.
+    """
 
     progress_weight: float = 1.0
     collision_weight: float = 10.0
     control_weight: float = 0.0
+    path_weight: float = 0.0
     safe_distance: float = 0.2
     temperature: float = 0.05
 
     def __post_init__(self):
         if self.temperature <= 0:
             raise ValueError(f"LossConfig.temperature must be > 0, got {self.temperature}")
-        for name in ("progress_weight", "collision_weight", "control_weight"):
+        for name in ("progress_weight", "collision_weight", "control_weight", "path_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"LossConfig.{name} must be >= 0, got {getattr(self, name)}")
 
 
-def episode_loss(rec: Rollout, cfg: MjxSceneConfig, loss_cfg: LossConfig = LossConfig()):
-    """Scalar loss of one episode and its terms (a dict of scalars)."""
-    progress = jnp.mean(rec.dist_to_goal) / cfg.route_length
-    clr = jnp.minimum(rec.clearance, 10.0)  # no obstacle: inf -> a finite, flat value
+def safe_norm(x, axis: int = -1):
+    """``|x|`` along ``axis`` with a finite gradient (0) where ``x = 0`` (``jnp.linalg.norm``'s
+    is NaN there, which a ``jnp.where`` around it would turn into NaN gradients elsewhere)."""
+    sq = jnp.sum(x * x, axis=axis)
+    pos = sq > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+
+
+def loss_terms(dist_to_goal, clearance, actions, path_length, route_length: float,
+               loss_cfg: LossConfig = LossConfig()):
+    """Scalar loss of one episode from its per-step records, and its terms (a dict of scalars).
+
+    ``dist_to_goal``, ``clearance`` ``(S,)`` after each step; ``actions`` ``(S, 2)``;
+    ``path_length`` the metres driven; ``route_length`` normalises distances.
+    """
+    progress = jnp.mean(dist_to_goal) / route_length
+    clr = jnp.minimum(clearance, 10.0)  # no obstacle: inf -> a finite, flat value
     tau = loss_cfg.temperature
     collision = jnp.mean(jax.nn.softplus((loss_cfg.safe_distance - clr) / tau) * tau)
-    control = jnp.mean(jnp.sum(rec.actions**2, -1))
+    control = jnp.mean(jnp.sum(actions**2, -1))
+    path = path_length / route_length
     loss = (loss_cfg.progress_weight * progress + loss_cfg.collision_weight * collision
-            + loss_cfg.control_weight * control)
-    return loss, {"progress": progress, "collision": collision, "control": control}
+            + loss_cfg.control_weight * control + loss_cfg.path_weight * path)
+    return loss, {"progress": progress, "collision": collision, "control": control, "path": path}
+
+
+def episode_loss(rec: Rollout, cfg: MjxSceneConfig, loss_cfg: LossConfig = LossConfig()):
+    """Scalar loss of one episode and its terms (a dict of scalars; :func:`loss_terms`)."""
+    start = jnp.asarray(cfg.start, rec.poses.dtype)[None, :2]
+    xy = jnp.concatenate([start, rec.poses[:, :2]], 0)
+    path = jnp.sum(safe_norm(jnp.diff(xy, axis=0)))
+    return loss_terms(rec.dist_to_goal, rec.clearance, rec.actions, path, cfg.route_length, loss_cfg)
 
 
 def episode_metrics(rec: Rollout, cfg: MjxSceneConfig) -> dict:

@@ -40,10 +40,10 @@ import numpy as np
 from mfneupan_jax import planner as planner_lib
 from mfneupan_jax.robot import rotation
 from mfneupan_jax.sim import worlds as worlds_lib
-from mfneupan_jax.sim.mjx_env import _IMPL, _mjx, _mjx_numerics
+from mfneupan_jax.sim.mjx_env import _IMPL, _mjx, _mjx_numerics, safe_norm
 
-__all__ = ["BatchPlanner", "EpisodeBatch", "batch_planner", "make_batch_runner", "episode_dicts",
-           "robot_model"]
+__all__ = ["BatchPlanner", "EpisodeBatch", "WorldRollout", "batch_planner", "make_batch_runner",
+           "make_world_rollout", "episode_dicts", "robot_model"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -152,20 +152,21 @@ def robot_model():
     return mujoco.MjModel.from_xml_string(xml)
 
 
-def make_batch_runner(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: np.ndarray,
-                      curve_style: str = "line", min_radius: float = 4.0, max_steps: int = 1000,
-                      arrive_threshold: float = 0.1, record_trajectory: bool = False,
-                      slots: int = 32, mesh=None) -> Callable[[jax.Array], EpisodeBatch]:
-    """A jitted ``run(keys (N, 2)) -> EpisodeBatch`` of ``N`` episodes of ``spec`` (module doc).
+class _Stepper(NamedTuple):
+    """The pieces of one slot's episode (closures over the world, planner and route)."""
 
-    The episodes run ``slots`` at a time (``vmap``); a slot whose episode ends starts the next
-    key's, so the batch stays full (a ``vmap`` of whole episodes would run every element until
-    the longest one ends). ``mesh``: a 1-D ``jax.sharding.Mesh`` of local devices; each runs
-    its own queue (``shard_map``: ``N / D`` keys through ``slots / D`` slots, its loop stopping
-    on its own, no collectives), so ``N`` and ``slots`` must be multiples of the ``D`` devices.
+    init: Callable  # key -> carry at the episode's start
+    over: Callable  # carry -> bool, the episode has ended
+    body: Callable  # (params, carry) -> carry after one control step
+    result: Callable  # carry -> EpisodeBatch row
+    end: jax.Array  # (2,) the route end
 
-    ``waypoints`` ``(M, 3)``: the route from the robot's start (``irsim_env.build_route``).
-    The planner's weights are baked in; new keys (seeds) reuse the compiled program.
+
+def _stepper(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: np.ndarray, curve_style: str,
+             min_radius: float, max_steps: int, arrive_threshold: float,
+             record_trajectory: bool) -> _Stepper:
+    """The per-slot functions of :func:`make_batch_runner` and :func:`make_world_rollout`, with
+    the planner's parameters an argument of the step (so they can be traced and differentiated).
 
     Raises:
       ValueError: the planner's step time differs from the world's, or the lidar has more beams
@@ -200,7 +201,6 @@ def make_batch_runner(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: n
     else:
         path = planner_lib.make_path(cfg, np.asarray(waypoints, np.float64), curve_style, min_radius)
     end = jnp.asarray(np.asarray(waypoints, np.float64)[-1, :2], jnp.float32)
-    params = None if dwa else planner.params
     stops_robot = spec.collision_mode != "unobstructed"
     S = int(max_steps)
     rec_len = S + 1 if record_trajectory else 1
@@ -221,9 +221,9 @@ def make_batch_runner(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: n
         col0 = clr0 <= 0
         return dict(
             scene=scene, t=zero_i, data=data, pstate=pstate, obs=obs, mf=mf_carry,
-            robot_vel=jnp.zeros(2, jnp.float32), pose=start,
+            robot_vel=jnp.zeros(2, jnp.float32), action=jnp.zeros(2, jnp.float32), pose=start,
             collision=col0, collision_step=jnp.where(col0, 0, -1).astype(jnp.int32),
-            path=zero_f, min_clear=jnp.maximum(clr0, 0.0), arrived=jnp.zeros((), bool),
+            path=zero_f, min_clear=jnp.maximum(clr0, 0.0), clear=clr0, arrived=jnp.zeros((), bool),
             stopped=zero_i, breaks=zero_i, vel_sq=zero_f, vel_n=zero_i, vel_sq_mv=zero_f,
             vel_n_mv=zero_i, poses=jnp.zeros((rec_len, 3), jnp.float32).at[0].set(start),
         )
@@ -233,12 +233,16 @@ def make_batch_runner(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: n
         return ((c["collision"] & stops_robot) | (jnp.linalg.norm(c["pose"][:2] - end) < arrive_threshold)
                 | (c["t"] >= S))
 
-    def body(c):
-        """One control step of one slot (run_episode's order, module docstring)."""
+    def body(params, c):
+        """One control step of one slot (run_episode's order, module docstring). Gradients
+        reach the weights through the robot's motion only: the lidar points and the obstacles'
+        reaction to the robot are held constant (``stop_gradient``)."""
         scene = c["scene"]
         pose = c["pose"]
         shapes, radius = worlds_lib.obstacle_arrays(scene, c["obs"])
-        pts, hit, vel, owner = worlds_lib.lidar_scan(spec, pose, shapes, radius, c["obs"].vel)
+        pts, hit, vel, owner = worlds_lib.lidar_scan(spec, jax.lax.stop_gradient(pose), shapes, radius,
+                                                     c["obs"].vel)
+        pts, vel = jax.lax.stop_gradient(pts), jax.lax.stop_gradient(vel)
         if dwa:
             o = dwa_lib.step(cfg, planner.geom, c["pstate"], pose, pts, hit)
             out = _Out(action=o.action, arrived=o.arrived, state=o.state,
@@ -280,17 +284,19 @@ def make_batch_runner(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: n
         new_pose = jnp.stack([q[0], q[1], worlds_lib._wrap(q[2])]).astype(jnp.float32)
         data = data.replace(qpos=data.qpos.at[2].set(new_pose[2]))
         robot_vel = qvel[:2].astype(jnp.float32)
-        obs = worlds_lib.step_obstacles(spec, scene, c["obs"], pose, robot_vel)
+        obs = worlds_lib.step_obstacles(spec, scene, c["obs"], jax.lax.stop_gradient(pose),
+                                        jax.lax.stop_gradient(robot_vel))
         shapes, radius = worlds_lib.obstacle_arrays(scene, obs)
         clr = jnp.min(worlds_lib.robot_clearance(spec, new_pose, shapes, radius))
         t1 = c["t"] + 1
         hit_now = (clr <= 0) & ~c["collision"]
         return dict(
             scene=scene, t=t1, data=data, pstate=out.state, obs=obs, mf=mf_new, robot_vel=robot_vel,
+            action=out.action.astype(jnp.float32),
             pose=new_pose, collision=c["collision"] | (clr <= 0),
             collision_step=jnp.where(hit_now, t1, c["collision_step"]),
-            path=c["path"] + jnp.linalg.norm(new_pose[:2] - pose[:2]),
-            min_clear=jnp.minimum(c["min_clear"], jnp.maximum(clr, 0.0)),
+            path=c["path"] + safe_norm(new_pose[:2] - pose[:2]),
+            min_clear=jnp.minimum(c["min_clear"], jnp.maximum(clr, 0.0)), clear=clr,
             arrived=out.arrived, stopped=c["stopped"] + out.stopped.astype(jnp.int32),
             breaks=c["breaks"] + out.stall_break.astype(jnp.int32),
             vel_sq=c["vel_sq"] + vel_sq, vel_n=c["vel_n"] + vel_n,
@@ -309,16 +315,53 @@ def make_batch_runner(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: n
             rvo_overflow=c["obs"].overflow, poses=c["poses"],
         )
 
-    def lead(mask, a):
-        return mask.reshape(mask.shape + (1,) * (a.ndim - 1))
+    return _Stepper(init=init, over=over, body=body, result=result, end=end)
 
+
+def _lead(mask, a):
+    return mask.reshape(mask.shape + (1,) * (a.ndim - 1))
+
+
+def make_batch_runner(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: np.ndarray,
+                      curve_style: str = "line", min_radius: float = 4.0, max_steps: int = 1000,
+                      arrive_threshold: float = 0.1, record_trajectory: bool = False,
+                      slots: int = 32, mesh=None, params_argument: bool = False
+                      ) -> Callable[..., EpisodeBatch]:
+    """A jitted ``run(keys (N, 2)) -> EpisodeBatch`` of ``N`` episodes of ``spec`` (module doc).
+
+    The episodes run ``slots`` at a time (``vmap``); a slot whose episode ends starts the next
+    key's, so the batch stays full (a ``vmap`` of whole episodes would run every element until
+    the longest one ends). ``mesh``: a 1-D ``jax.sharding.Mesh`` of local devices; each runs
+    its own queue (``shard_map``: ``N / D`` keys through ``slots / D`` slots, its loop stopping
+    on its own, no collectives), so ``N`` and ``slots`` must be multiples of the ``D`` devices.
+
+    ``waypoints`` ``(M, 3)``: the route from the robot's start (``irsim_env.build_route``).
+    The planner's weights are baked in; new keys (seeds) reuse the compiled program. With
+    ``params_argument`` the function is ``run(keys, params)`` instead: the planner's
+    :class:`~mfneupan_jax.planner.PlannerParams` (weights, DUNE) are an argument, so new weights
+    reuse the compiled program too (the tuner's held-out episodes).
+
+    Raises:
+      ValueError: the planner's step time differs from the world's, or the lidar has more beams
+        than the planner takes points.
+    """
+    if params_argument and bp.is_dwa:
+        raise ValueError("params_argument: DWA has no planner parameters")
+    fns = _stepper(spec, bp, waypoints, curve_style, min_radius, max_steps, arrive_threshold,
+                   record_trajectory)
+    init, over, result = fns.init, fns.over, fns.result
+    lead = _lead
     n_dev = 1 if mesh is None else int(mesh.devices.size)
     if slots % n_dev:
         raise ValueError(f"slots={slots} must be a multiple of the {n_dev} devices of the mesh")
 
-    def run(keys):
+    def run(keys, params):
         """All ``N = len(keys)`` episodes through ``slots`` slots: a slot whose episode ends
         takes the next key, so the batch stays full until the queue is empty."""
+
+        def body(c):
+            return fns.body(params, c)
+
         N = keys.shape[0]
         B = min(int(slots) // n_dev, N)
         carry = jax.vmap(init)(keys[:B])
@@ -350,20 +393,75 @@ def make_batch_runner(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: n
         st = jax.lax.while_loop(lambda st: st[2].any(), loop_body, st)
         return jax.tree.map(lambda o: o[:N], st[4])
 
+    baked = None if bp.is_dwa else bp.planner.params
     if mesh is None:
-        return jax.jit(run)
+        return jax.jit(run) if params_argument else jax.jit(lambda keys: run(keys, baked))
     from jax.sharding import PartitionSpec  # noqa: PLC0415
 
     axis = mesh.axis_names[0]
-    sharded = jax.jit(jax.shard_map(run, mesh=mesh, in_specs=PartitionSpec(axis),
-                                    out_specs=PartitionSpec(axis), check_vma=False))
+    if params_argument:  # keys split over the devices, the parameters replicated
+        sharded = jax.jit(jax.shard_map(run, mesh=mesh, in_specs=(PartitionSpec(axis), PartitionSpec()),
+                                        out_specs=PartitionSpec(axis), check_vma=False))
+    else:
+        sharded = jax.jit(jax.shard_map(lambda keys: run(keys, baked), mesh=mesh,
+                                        in_specs=PartitionSpec(axis), out_specs=PartitionSpec(axis),
+                                        check_vma=False))
 
-    def run_on_mesh(keys):
+    def run_on_mesh(keys, *params):
         if keys.shape[0] % n_dev:
             raise ValueError(f"{keys.shape[0]} keys: a multiple of the {n_dev} devices is needed")
-        return sharded(keys)
+        return sharded(keys, *params)
 
     return run_on_mesh
+
+
+class WorldRollout(NamedTuple):
+    """One fixed-length episode of a world for the tuner (leading axis: steps; a batch axis in
+    front under ``vmap``). After the episode ends (arrival, or a collision in a world that stops
+    the robot) every row repeats its last state."""
+
+    dist_to_goal: jax.Array  # (S,) m from the route end after each step
+    clearance: jax.Array  # (S,) m, exact clearance after each step (<= 0 in contact)
+    actions: jax.Array  # (S,) x 2, the action executed in each step (zero once ended)
+    path_length: jax.Array  # () m driven
+    episode: EpisodeBatch  # the episode's outcome after the S steps (as make_batch_runner's)
+
+
+def make_world_rollout(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: np.ndarray,
+                       curve_style: str = "line", min_radius: float = 4.0, steps: int = 150,
+                       arrive_threshold: float = 0.1, truncation: int = 0, remat: bool = True
+                       ) -> Callable[[Any, jax.Array], WorldRollout]:
+    """``rollout(params, key) -> WorldRollout``: ``steps`` control steps of the episode of
+    ``key`` (pure; ``vmap`` over keys and parameters; differentiable in ``params``).
+
+    The same step as :func:`make_batch_runner` (an episode of ``key`` here is the batch engine's
+    episode of ``key`` cut at ``steps``), as a ``lax.scan`` of fixed length that reverse-mode
+    autodiff can go through (the planner needs ``pan_early_exit=False`` for that). Gradients
+    reach ``params`` through the robot's motion; ``truncation=k > 0`` cuts the carried state from
+    the gradient every ``k`` steps (as :func:`mfneupan_jax.sim.mjx_env.rollout`), ``remat``
+    recomputes each step in the backward pass.
+    """
+    if bp.is_dwa:
+        raise ValueError("make_world_rollout runs the NeuPAN planners (DWA has no parameters)")
+    fns = _stepper(spec, bp, waypoints, curve_style, min_radius, steps, arrive_threshold, False)
+
+    def rollout(params, key):
+        def step(c, t):
+            if truncation > 0:
+                cut = (t % truncation) == 0
+                c = jax.tree.map(lambda a: jnp.where(cut, jax.lax.stop_gradient(a), a), c)
+            go = ~fns.over(c)
+            n = fns.body(params, c)
+            c = jax.tree.map(lambda a, b: jnp.where(_lead(go, a), a, b), n, c)
+            act = jnp.where(go, n["action"], 0.0)
+            return c, (safe_norm(c["pose"][:2] - fns.end), c["clear"], act)
+
+        step_fn = jax.checkpoint(step) if remat else step
+        c, (dist, clear, act) = jax.lax.scan(step_fn, fns.init(key), jnp.arange(int(steps)))
+        return WorldRollout(dist_to_goal=dist, clearance=clear, actions=act, path_length=c["path"],
+                            episode=fns.result(c))
+
+    return rollout
 
 
 def episode_dicts(batch: EpisodeBatch, seeds, arrive_threshold: float, route_length_m: float,
