@@ -56,6 +56,7 @@ tune:                      # mfneupan_jax.tuning.TuneConfig
   gradient: smoothed       # smoothed (antithetic Gaussian smoothing) | pathwise (jax.grad, truncated)
                            # | cmaes (evosax CMA-ES, 2 pairs candidates a generation, step sigma)
   truncation: 10           # pathwise: steps between gradient cuts (0: none)
+  chunk: 256               # rollouts per compiled call (memory grows with it; a multiple of the devices)
 planner_velocities: null   # true: the planner (mfneupan: perception) gets each lidar point's true
                            # obstacle velocity; null: true for neupan*, *_gtvel, false for mfneupan
                            # (with world=: by the planner's name, as run_batch: *_gtvel only)

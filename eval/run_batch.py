@@ -196,7 +196,7 @@ def main(cfg: DictConfig) -> dict:
         cli.number(raw, key, **kw)
     if raw["devices"] is not None:
         cli.number(raw, "devices", integer=True, minimum=1)
-    name = raw["controller"] or HydraConfig.get().runtime.choices.get("planner")
+    name = sim.controller_name(raw["controller"], raw["planner"], HydraConfig.get().runtime.choices.get("planner"))
     if raw.get("suite"):
         return _suite(raw, name)
     world_arg = str(raw["world"])

@@ -54,7 +54,7 @@ def main(cfg: DictConfig) -> dict:
                     ("workers", dict(integer=True, minimum=1))):
         cli.number(raw, key, **kw)
     choices = HydraConfig.get().runtime.choices
-    name = raw["controller"] or choices.get("planner")
+    name = sim.controller_name(raw["controller"], raw["planner"], choices.get("planner"))
     world_arg = str(raw["world"])
     world = sim.resolve_world(
         _abs(world_arg) if _abs(world_arg).is_file() else world_arg, ROOT / "configs" / "worlds"

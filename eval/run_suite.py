@@ -115,8 +115,9 @@ def main(cfg: DictConfig) -> list:
         seeds = list(range(int(w.get("episodes", 1))))
         bar.set_postfix(world=w["name"], planner=p)
         pcfg = sim.with_route_settings(planner_cfgs[p], _abs(w["route"], ROOT) if w.get("route") else None)
+        name = sim.controller_name(None, pcfg, p)  # a preset may name the controller it configures
         report = sim.run_episodes(
-            world, lambda p=p, pcfg=pcfg: sim.make_controller(p, pcfg, raw["robot"]), seeds, route,
+            world, lambda name=name, pcfg=pcfg: sim.make_controller(name, pcfg, raw["robot"]), seeds, route,
             settings, on_episode=lambda ep: bar.update(1),
         )
         ref = baseline.get((f"{w['name']}/diff", _BASELINE_MODE.get(p, "none"))) if w.get("reference") else None

@@ -68,6 +68,8 @@ class TuneConfig:
         docstring) or ``cmaes`` (evosax's CMA-ES, ``2 pairs`` candidates a generation, initial
         step ``sigma``; ``learning_rate`` and ``max_grad_norm`` are not used).
       truncation: steps between gradient cuts of the pathwise estimator (0: none).
+      chunk: rollouts per compiled call (an iteration's rollouts run in calls of this many;
+        memory grows with it).
     """
 
     names: tuple[str, ...] = ("rho_1", "eta")
@@ -81,6 +83,7 @@ class TuneConfig:
     max_grad_norm: float = 1.0
     gradient: str = "smoothed"
     truncation: int = 10
+    chunk: int = 256
 
     def __post_init__(self):
         if not self.names:
@@ -92,7 +95,7 @@ class TuneConfig:
             )
         if len(set(self.names)) != len(self.names):
             raise ValueError(f"TuneConfig.names has duplicates: {list(self.names)}")
-        for name in ("iterations", "pairs", "batch", "eval_batch"):
+        for name in ("iterations", "pairs", "batch", "eval_batch", "chunk"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TuneConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.gradient not in ("smoothed", "pathwise", "cmaes"):

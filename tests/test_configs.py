@@ -61,7 +61,8 @@ def test_misspelled_planner_key_fails_loudly(planner):
 
 @pytest.mark.parametrize(
     "name",
-    ["run_irsim", "train_dune", "bench_latency", "run_suite", "fit_gmm", "compare_runs", "tune_weights"],
+    ["run_irsim", "train_dune", "bench_latency", "run_suite", "fit_gmm", "compare_runs", "tune_weights",
+     "tuning_table"],
 )
 def test_top_level_configs_compose(name):
     if not (CONFIGS / f"{name}.yaml").is_file():

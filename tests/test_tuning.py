@@ -196,4 +196,22 @@ def test_tune_weights_on_a_world_with_cmaes_checkpoints_and_resumes(tmp_path):
                                                              "planner=tuned"]).planner, resolve=True)
         plain = OmegaConf.to_container(compose("run_irsim", ["planner=neupan"]).planner, resolve=True)
     assert tuned["weights"]["rho_1"] == pytest.approx(resumed["tuned_weights"]["rho_1"])
+    assert tuned.pop("controller") == "neupan"  # what entry points build for planner=tuned
     assert {k: v for k, v in tuned.items() if k != "weights"} == {k: v for k, v in plain.items() if k != "weights"}
+    from mfneupan_jax import sim
+
+    assert sim.controller_name(None, dict(tuned, controller="neupan"), "tuned") == "neupan"
+    assert sim.controller_name("dwa", {"controller": "neupan"}, "tuned") == "dwa"
+    assert sim.controller_name(None, {}, "neupan") == "neupan"
+    sim.make_controller("neupan", dict(tuned, controller="neupan"), None)  # the key is consumed
+    # train/tuning_table.py: the comparison table's row of the run
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("tuning_table", ROOT / "train" / "tuning_table.py")
+    table = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(table)
+    r = table.row(resumed)
+    assert r["estimator"] == "cmaes" and r["rollouts_per_iteration"] == 2 * 3 and r["iterations"] == 2
+    assert r["grad_over_se_median"] is None and r["before"] == "{success}/{collision}/{timeout}".format(
+        **resumed["held_out_before"])
+    assert "| cmaes (2 it.) | 2 x 6 |" in table.markdown([r])

@@ -154,7 +154,7 @@ def _table(before: dict, after: dict) -> str:
     return "\n".join(lines)
 
 
-def _scene_setup(raw: dict, planner_raw: dict, choice: str, multi: bool, loss_cfg, tune) -> dict:
+def _scene_setup(raw: dict, planner_raw: dict, name: str, multi: bool, loss_cfg, tune) -> dict:
     """Straight-route MJX scenes (``scene:``): the rollouts, the scene draws and the held-out
     scoring of :func:`main`."""
     if multi:  # planner=mfneupan: perception, prediction and the multi-frame set in the loop
@@ -165,7 +165,7 @@ def _scene_setup(raw: dict, planner_raw: dict, choice: str, multi: bool, loss_cf
     pcfg, robot = planner.cfg, planner.robot
     velocities = raw["planner_velocities"]
     if velocities is None:  # true velocities for single-frame planners and *_gtvel oracles
-        velocities = not multi or choice.endswith("_gtvel")
+        velocities = not multi or name.endswith("_gtvel")
     velocities = bool(velocities)
     scene_cfg = from_dict(mjx_env.MjxSceneConfig, raw["scene"])
     env = mjx_env.make_env(scene_cfg, robot)
@@ -206,7 +206,7 @@ def _scene_setup(raw: dict, planner_raw: dict, choice: str, multi: bool, loss_cf
     }
 
 
-def _world_setup(raw: dict, planner_raw: dict, choice: str, loss_cfg, tune) -> dict:
+def _world_setup(raw: dict, planner_raw: dict, name: str, loss_cfg, tune) -> dict:
     """``world=``: an IR-SIM world's scenes in the batch engine (``mjx_world``), training
     rollouts cut at ``world_steps``, held-out seeds run as whole episodes."""
     world_arg = str(raw["world"])
@@ -218,7 +218,6 @@ def _world_setup(raw: dict, planner_raw: dict, choice: str, loss_cfg, tune) -> d
                                      keep=sim.overridden_keys(HydraConfig.get().overrides.task))
     planner_raw.clear()
     planner_raw.update(merged, pan_early_exit=False)  # main records what ran
-    name = choice
     if raw["planner_velocities"] is not None:
         raise ValueError("planner_velocities: with world= the planner's name says it "
                          "(planner=neupan_gtvel / mfneupan_gtvel for the simulator's velocities)")
@@ -285,13 +284,14 @@ def _host(tree):
     return jax.tree.map(lambda a: jnp.asarray(np.asarray(a)), tree)
 
 
-def _preset(choice: str, tuned: dict, gradient: str, where: str) -> str:
+def _preset(choice: str, controller: str, tuned: dict, gradient: str, where: str) -> str:
     """``tuned_weights.yaml``: a planner preset, ``choice`` with the weights found (copy it to
     ``configs/planner/<name>.yaml`` and run ``planner=<name>``, or pass the weights as
-    ``planner.weights.<w>=`` overrides)."""
+    ``planner.weights.<w>=`` overrides). ``controller`` tells the entry points which registered
+    controller the preset configures (``sim.controller_name``)."""
     head = (f"# planner={choice} with the weights found by train/tune_weights.py ({gradient}, {where}).\n"
             "# A planner preset: copy to configs/planner/<name>.yaml and run planner=<name>.\n")
-    doc = ({"defaults": [choice, "_self_"]} if choice else {}) | {"weights": tuned}
+    doc = ({"defaults": [choice, "_self_"]} if choice else {}) | {"controller": controller, "weights": tuned}
     return head + yaml.safe_dump(doc, sort_keys=False)
 
 
@@ -348,23 +348,40 @@ def main(cfg: DictConfig) -> dict:
 
     planner_raw = dict(raw["planner"])
     planner_raw["pan_early_exit"] = False  # the rollouts are vmapped; a fixed loop costs the same
+    controller = sim.controller_name(None, planner_raw, choice)  # a tuned preset names its base
+    planner_raw.pop("controller", None)
     multi = "perception" in planner_raw or "multiframe" in planner_raw
     if on_world:
-        setup = _world_setup(raw, planner_raw, choice, loss_cfg, tune)
+        setup = _world_setup(raw, planner_raw, controller, loss_cfg, tune)
     else:
-        setup = _scene_setup(raw, planner_raw, choice, multi, loss_cfg, tune)
+        planner_raw.pop("from_route", None)  # a route's settings: with world= and route= only
+        setup = _scene_setup(raw, planner_raw, controller, multi, loss_cfg, tune)
     base, names, episode = setup["base"], tune.names, setup["episode"]
 
     # One compiled rollout program per run: ``chunk`` rollouts, each with its own weights and
-    # scene. An estimate runs its (2n + 1) B weight sets on the batch's scenes as one chunk.
-    chunk = (2 * tune.pairs + 1) * tune.batch
-    devices = _devices(raw.get("devices"), chunk, tune.batch)
+    # scene. An estimate's (2n + 1) B rollouts (pathwise: B) run through it in calls of ``chunk``
+    # (the last one padded), which bounds the memory.
+    B = tune.batch
+    total = B if tune.gradient == "pathwise" else (2 * tune.pairs + 1) * B
+    chunk = min(tune.chunk, total)
+    devices = _devices(raw.get("devices"), chunk, B)
     sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
     shard = lambda tree: jax.device_put(tree, sharding)  # noqa: E731  the leading (batch) axis
-    _flat_losses = jax.jit(jax.vmap(episode))
-    flat_losses = lambda thetas, scenes: _flat_losses(shard(thetas), shard(scenes))  # noqa: E731
     tile = lambda tree, k: jax.tree.map(lambda a: jnp.concatenate([a] * k, 0), tree)  # noqa: E731
-    B = tune.batch
+
+    def chunked(fn, *trees):
+        """``fn`` over the leading axis of ``trees`` in calls of ``chunk`` rows, concatenated."""
+        R = jax.tree.leaves(trees)[0].shape[0]
+        parts = []
+        for i in range(0, R, chunk):
+            idx = np.minimum(np.arange(i, i + chunk), R - 1)  # pad with the last row
+            parts.append(fn(*(shard(jax.tree.map(lambda a: a[idx], t)) for t in trees)))  # noqa: B023
+        return jax.tree.map(lambda *a: jnp.concatenate(a, 0)[:R], *parts)
+
+    _flat_losses = jax.jit(jax.vmap(episode))
+
+    def flat_losses(thetas, scenes):  # (R, P), R scenes -> (R,) losses, R records
+        return chunked(_flat_losses, thetas, scenes)
 
     def set_losses(thetas, scenes):  # (M, B, P) -> (M, B): set m's row b on scene b
         M = thetas.shape[0]
@@ -375,16 +392,14 @@ def main(cfg: DictConfig) -> dict:
         return smoothed_gradient(lambda th: set_losses(th, scenes), theta, key, tune.sigma, tune.pairs,
                                  scenes=B)
 
-    @jax.jit
-    def _pathwise(theta, scenes):
-        losses, grads = jax.vmap(jax.value_and_grad(lambda th, sc: setup["pathwise_episode"](th, sc)),
-                                 in_axes=(None, 0))(theta, scenes)
-        (loss, loss_se), (grad, grad_se) = per_scene_mean(losses), per_scene_mean(grads)
-        return TuneStep(loss=loss, grad=grad, perturbed_losses=loss[None], grad_se=grad_se, loss_se=loss_se)
+    _pathwise = jax.jit(jax.vmap(jax.value_and_grad(lambda th, sc: setup["pathwise_episode"](th, sc))))
 
     def pathwise(theta, scenes, key):
         del key
-        return _pathwise(_host(theta), shard(scenes))
+        thetas = jnp.broadcast_to(_host(theta), (B,) + theta.shape)
+        losses, grads = chunked(_pathwise, thetas, scenes)
+        (loss, loss_se), (grad, grad_se) = per_scene_mean(losses), per_scene_mean(grads)
+        return TuneStep(loss=loss, grad=grad, perturbed_losses=loss[None], grad_se=grad_se, loss_se=loss_se)
 
     key = jax.random.PRNGKey(tune.seed)
     theta0 = log_weights(base.weights, names)
@@ -483,7 +498,7 @@ def main(cfg: DictConfig) -> dict:
         w = csv.DictWriter(f, fieldnames=list(history[0]))
         w.writeheader()
         w.writerows(history)
-    (out_dir / "tuned_weights.yaml").write_text(_preset(choice, tuned, tune.gradient, setup["title"]))
+    (out_dir / "tuned_weights.yaml").write_text(_preset(choice, controller, tuned, tune.gradient, setup["title"]))
     if raw["plot"]:
         from mfneupan_jax.plots import tuning_figure  # noqa: PLC0415
 

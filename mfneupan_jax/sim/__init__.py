@@ -18,6 +18,7 @@ from mfneupan_jax.sim.controllers import (
     MfNeuPANOracleController,
     Observation,
     PlannerController,
+    controller_name,
     make_controller,
     overridden_keys,
     register_controller,
@@ -42,7 +43,7 @@ from mfneupan_jax.sim.metrics import format_table, summarize, table_rows, write_
 
 __all__ = [
     "CONTROLLERS", "Controller", "ControlResult", "DWAController", "MfNeuPANController",
-    "MfNeuPANOracleController", "Observation", "PlannerController", "make_controller",
+    "MfNeuPANOracleController", "Observation", "PlannerController", "controller_name", "make_controller",
     "overridden_keys", "register_controller", "route_planner_settings", "with_route_settings",
     "ControllerSpec", "EpisodeSettings", "run_episode", "run_episodes",
     "Route", "build_route", "constraints_mismatch", "cpu_name", "load_route", "make_env",

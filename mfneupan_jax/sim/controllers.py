@@ -103,6 +103,16 @@ def register_controller(name: str, factory: ControllerFactory | str | None = Non
     return factory
 
 
+def controller_name(explicit: str | None, planner_cfg: Mapping[str, Any], choice: str | None) -> str:
+    """The registered controller an entry point builds: ``explicit`` (its ``controller=`` key),
+    else the planner config's own ``controller`` key (a preset that extends another, such as the
+    tuner's ``tuned_weights.yaml``: ``controller: mfneupan``), else the ``planner=`` choice."""
+    name = explicit or planner_cfg.get("controller") or choice
+    if not name:
+        raise ValueError("no controller: pass controller=<name> or a planner= preset")
+    return str(name)
+
+
 def make_controller(name: str, cfg: Mapping[str, Any], robot_cfg: Mapping[str, Any] | None):
     """Builds the controller registered as ``name`` from a planner config and a robot config."""
     if name not in CONTROLLERS:
@@ -120,6 +130,7 @@ def make_controller(name: str, cfg: Mapping[str, Any], robot_cfg: Mapping[str, A
         CONTROLLERS[name] = factory
     cfg = dict(cfg)
     cfg.pop("from_route", None)  # consumed by with_route_settings
+    cfg.pop("controller", None)  # consumed by controller_name
     return factory(cfg, None if robot_cfg is None else dict(robot_cfg))
 
 

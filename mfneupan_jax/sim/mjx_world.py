@@ -79,6 +79,7 @@ def batch_planner(name: str, planner_cfg: Mapping[str, Any], robot_cfg: Mapping[
     factory = c.CONTROLLERS.get(name)
     cfg = dict(planner_cfg)
     cfg.pop("from_route", None)
+    cfg.pop("controller", None)
     robot = None if robot_cfg is None else dict(robot_cfg)
     if factory in (c._neupan_factory, c._neupan_gtvel_factory):
         return BatchPlanner(planner_lib.Planner.from_dict(cfg, robot, checkpoint=checkpoint),
@@ -350,7 +351,6 @@ def make_batch_runner(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: n
     fns = _stepper(spec, bp, waypoints, curve_style, min_radius, max_steps, arrive_threshold,
                    record_trajectory)
     init, over, result = fns.init, fns.over, fns.result
-    lead = _lead
     n_dev = 1 if mesh is None else int(mesh.devices.size)
     if slots % n_dev:
         raise ValueError(f"slots={slots} must be a multiple of the {n_dev} devices of the mesh")
@@ -372,7 +372,7 @@ def make_batch_runner(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: n
             carry, ep, active, nxt, out = st
             go = ~jax.vmap(over)(carry)  # an episode that has ended stays as it ended
             stepped = jax.vmap(body)(carry)
-            carry = jax.tree.map(lambda n, o: jnp.where(lead(go, n), n, o), stepped, carry)
+            carry = jax.tree.map(lambda n, o: jnp.where(_lead(go, n), n, o), stepped, carry)
             fin = active & jax.vmap(over)(carry)
             idx = jnp.where(fin, ep, N)  # row N collects the slots that did not finish
             out = jax.tree.map(lambda o, r: o.at[idx].set(r), out, jax.vmap(result)(carry))
@@ -382,7 +382,7 @@ def make_batch_runner(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: n
                 new_ep = nxt + jnp.cumsum(fin.astype(jnp.int32)) - 1
                 take = fin & (new_ep < N)
                 fresh = jax.vmap(init)(keys[jnp.clip(new_ep, 0, N - 1)])
-                carry = jax.tree.map(lambda f, o: jnp.where(lead(take, f), f, o), fresh, carry)
+                carry = jax.tree.map(lambda f, o: jnp.where(_lead(take, f), f, o), fresh, carry)
                 return (carry, jnp.where(take, new_ep, ep), jnp.where(fin, take, active),
                         nxt + jnp.sum(take).astype(jnp.int32))
 
