@@ -259,7 +259,9 @@ def _stepper(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: np.ndarray
             pcfg = mf.perception_cfg
             sensor = jnp.concatenate([pose[:2] + rotation(pose[2]) @ jnp.asarray(pcfg.sensor_offset[:2], jnp.float32),
                                       pose[2:3] + pcfg.sensor_yaw])
-            cloud = (pts - sensor[None, :2]) @ rotation(sensor[2])
+            # perception sees the cloud as data: its clustering and tracking are not
+            # differentiated (their distances have NaN derivatives where points coincide)
+            cloud = jax.lax.stop_gradient((pts - sensor[None, :2]) @ rotation(sensor[2]))
             r = jnp.linalg.norm(cloud, axis=-1)
             cmask = hit & (r >= pcfg.range_min) & (r <= pcfg.range_max)
             cloud = jnp.where(cmask[:, None], cloud, 0.0)
