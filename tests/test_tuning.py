@@ -81,7 +81,7 @@ def test_loss_terms_and_safe_norm():
         M.LossConfig(path_weight=-1.0)
 
 
-def _small_world_neupan():
+def _small_world_neupan(planner: str = "neupan"):
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
@@ -89,13 +89,13 @@ def _small_world_neupan():
     from mfneupan_jax.sim import mjx_world, worlds
 
     with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base=None):
-        cfg = OmegaConf.to_container(compose(config_name="run_batch", overrides=["planner=neupan"]),
+        cfg = OmegaConf.to_container(compose(config_name="run_batch", overrides=[f"planner={planner}"]),
                                      resolve=True)
     pc = dict(cfg["planner"], pan_early_exit=False)
     spec = worlds.load_world(sim.resolve_world("random_dynamic", ROOT / "configs" / "worlds"))
     full = sim.build_route(np.asarray(spec.robot_start, np.float64),
                            None if spec.robot_goal is None else np.asarray(spec.robot_goal, np.float64), None)
-    bp = mjx_world.batch_planner("neupan", pc, cfg["robot"])
+    bp = mjx_world.batch_planner(planner, pc, cfg["robot"])
     return spec, bp, (spec, bp, full.waypoints, full.curve_style, full.min_radius)
 
 
@@ -151,6 +151,27 @@ def test_world_rollout_gradient_is_finite_and_matches_finite_differences_in_d_ma
     h = 0.01
     fd = (f(x0 + h)[0] - f(x0 - h)[0]) / (2 * h)
     assert float(grad) == pytest.approx(float(fd), rel=0.5, abs=1e-3)
+
+
+@pytest.mark.slow  # compiles the reverse pass of MfNeuPAN's world episode
+def test_mfneupan_world_rollout_gradient_is_finite():
+    """Perception is not differentiated (its cloud is data); its clustering distances gave NaN
+    gradients once the robot met movers."""
+    from mfneupan_jax.sim import mjx_world
+
+    spec, bp, args = _small_world_neupan("mfneupan")
+    ro = mjx_world.make_world_rollout(*args, steps=60)
+    base = bp.planner.params
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(2) + 1_000_000)
+
+    def loss(log_w):
+        p = base._replace(weights=base.weights._replace(rho_1=jnp.exp(log_w[0]), d_max=jnp.exp(log_w[1])))
+        r = jax.vmap(ro, in_axes=(None, 0))(p, keys)
+        return jnp.mean(jax.vmap(lambda d, c, a, pl: M.loss_terms(d, c, a, pl, 50.0)[0])(
+            r.dist_to_goal, r.clearance, r.actions, r.path_length))
+
+    val, grad = jax.jit(jax.value_and_grad(loss))(jnp.log(jnp.array([400.0, 1.0])))
+    assert np.isfinite(float(val)) and np.all(np.isfinite(np.asarray(grad)))
 
 
 def test_tune_weights_on_a_world_with_cmaes_checkpoints_and_resumes(tmp_path):

@@ -7,7 +7,7 @@ Per run: the estimator, scenes and rollouts per iteration, the median seconds of
 after the first (which compiles), the median over iterations of ``max_k |g_k| / se_k`` (how far
 the estimate stands out of its own noise; CMA-ES has none), the weights before and after, and the
 held-out scenes before and after (success / collision / timeout) with the successes gained and
-lost and the exact McNemar p. Writes Markdown and a JSON of the rows, and prints the table.
+lost and the exact McNemar p, and the mean path of the held-out successes before and after. Writes Markdown and a JSON of the rows, and prints the table.
 """
 
 from __future__ import annotations
@@ -55,20 +55,26 @@ def row(run: dict) -> dict:
         "before": f"{b['success']}/{b['collision']}/{b['timeout']}",
         "after": f"{a['success']}/{a['collision']}/{a['timeout']}",
         "gained": p["gained"], "lost": p["lost"], "mcnemar_p": p["mcnemar_p"],
+        "path_before_m": b.get("mean_path_m"), "path_after_m": a.get("mean_path_m"),
     }
+
+
+def _m(v) -> str:
+    return "-" if v is None else f"{v:.1f}"
 
 
 def markdown(rows: list[dict]) -> str:
     head = ("| estimator | scenes x rollouts / iteration | s / iteration | max grad / SE (median) | weights "
-            "| held-out before: success/collision/timeout | after | gained / lost, McNemar p |")
-    lines = [head, "|" + "---|" * 8]
+            "| held-out before: success/collision/timeout | after | gained / lost, McNemar p "
+            "| mean path of successes (m), before -> after |")
+    lines = [head, "|" + "---|" * 9]
     for r in rows:
         w = ", ".join(f"{n} {r['initial'][n]:.3g} -> {r['tuned'][n]:.3g}" for n in r["tuned"])
         snr = "-" if r["grad_over_se_median"] is None else f"{r['grad_over_se_median']:.2f}"
         lines.append(f"| {r['estimator']} ({r['iterations']} it.) | {r['scenes_per_iteration']} x "
                      f"{r['rollouts_per_iteration']} | {r['seconds_per_iteration']:.0f} | {snr} | {w} "
                      f"| {r['before']} ({r['held_out']}) | {r['after']} | {r['gained']} / {r['lost']}, "
-                     f"{r['mcnemar_p']:.3g} |")
+                     f"{r['mcnemar_p']:.3g} | {_m(r['path_before_m'])} -> {_m(r['path_after_m'])} |")
     return "\n".join(lines) + "\n"
 
 
