@@ -24,10 +24,10 @@ weight sets per scene; ``pathwise``: ``jax.grad`` through the rollouts; :mod:`mf
 and takes an Adam step, or runs a CMA-ES generation (``cmaes``, evosax). Held-out scenes are
 scored before and after, paired (exact McNemar p of the successes gained and lost). Writes to
 ``out_dir``: ``tune_weights.json`` (settings, per-iteration history, held-out results per
-scene), ``tune_weights.csv`` (the history), ``tune_weights.png``, ``tuned_weights.yaml`` (the
-weights found, a planner preset's ``weights``: ``python eval/run_irsim.py planner=neupan
-planner.weights.rho_1=...``, or merge it into a planner config) and ``checkpoint.pkl`` after every
-iteration (``resume=<it>`` goes on from it).
+scene), ``tune_weights.csv`` (the history), ``tune_weights.png``, ``tuned_weights.yaml`` (a
+planner preset: the planner with the weights found; copy it to ``configs/planner/<name>.yaml``
+and run ``planner=<name>``) and ``checkpoint.pkl`` after every iteration
+(``resume=<path to checkpoint.pkl>`` goes on from it).
 """
 
 from __future__ import annotations
