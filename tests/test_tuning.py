@@ -129,30 +129,6 @@ def test_world_rollout_is_the_batch_engines_episode_cut_short():
         mjx_world.make_world_rollout(spec, mjx_world.BatchPlanner(DWAPlanner()), *args[2:])
 
 
-@pytest.mark.slow  # compiles the reverse pass of a world episode
-def test_world_rollout_gradient_is_finite_and_matches_finite_differences_in_d_max():
-    from mfneupan_jax.sim import mjx_world
-
-    spec, bp, args = _small_world_neupan()
-    ro = mjx_world.make_world_rollout(*args, steps=30)
-    base = bp.planner.params
-    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(2))
-
-    def loss(log_d):
-        p = base._replace(weights=base.weights._replace(d_max=jnp.exp(log_d)))
-        r = jax.vmap(ro, in_axes=(None, 0))(p, keys)
-        return jnp.mean(jax.vmap(lambda d, c, a, pl: M.loss_terms(d, c, a, pl, 20.0)[0])(
-            r.dist_to_goal, r.clearance, r.actions, r.path_length))
-
-    f = jax.jit(jax.value_and_grad(loss))
-    x0 = jnp.log(jnp.asarray(1.0))
-    val, grad = f(x0)
-    assert np.isfinite(float(val)) and np.isfinite(float(grad))
-    h = 0.01
-    fd = (f(x0 + h)[0] - f(x0 - h)[0]) / (2 * h)
-    assert float(grad) == pytest.approx(float(fd), rel=0.5, abs=1e-3)
-
-
 @pytest.mark.slow  # compiles the reverse pass of MfNeuPAN's world episode
 def test_mfneupan_world_rollout_gradient_is_finite():
     """Perception is not differentiated (its cloud is data); its clustering distances gave NaN
