@@ -22,16 +22,9 @@ from __future__ import annotations
 import os
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-if "XLA_FLAGS" not in os.environ:
-    # one host CPU device per core, each running its share of the episodes on its own thread
-    # (MFNEUPAN_SHARD_DEVICES=N: N devices; hosts with GPUs use those)
-    _cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-    _n = int(os.environ.get("MFNEUPAN_SHARD_DEVICES", _cores))
-    os.environ["XLA_FLAGS"] = ((f"--xla_force_host_platform_device_count={_n} " if _n > 1 else "")
-                               + "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
 from mfneupan_jax import cli  # noqa: E402 - XLA reads its flags at the first computation
 
-cli.host_device_pool()  # more XLA threads than forced host devices
+cli.host_devices_per_core()  # one device per core, and the thread pool they need
 
 import csv  # noqa: E402
 import json  # noqa: E402

@@ -16,7 +16,8 @@ import pathlib
 import re
 import sys
 
-__all__ = ["setup", "cache_dir", "host_device_pool", "user_errors", "number", "UserError"]
+__all__ = ["setup", "cache_dir", "host_device_pool", "host_devices_per_core", "user_errors", "number",
+           "UserError"]
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +49,19 @@ def host_device_pool() -> None:
     m = re.search(r"xla_force_host_platform_device_count=(\d+)", os.environ.get("XLA_FLAGS", ""))
     if m and int(m.group(1)) > 1:
         os.environ.setdefault("NPROC", str((os.cpu_count() or 1) + int(m.group(1))))
+
+
+def host_devices_per_core() -> None:
+    """One XLA host CPU device per core (``MFNEUPAN_SHARD_DEVICES=N``: ``N``), each on one
+    thread, unless ``XLA_FLAGS`` is set already; then :func:`host_device_pool`. For the entry
+    points that shard over local devices (hosts with GPUs use those). Call it before the first
+    JAX computation."""
+    if "XLA_FLAGS" not in os.environ:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+        n = int(os.environ.get("MFNEUPAN_SHARD_DEVICES", cores))
+        os.environ["XLA_FLAGS"] = ((f"--xla_force_host_platform_device_count={n} " if n > 1 else "")
+                                   + "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+    host_device_pool()
 
 
 def setup(compilation_cache: bool = True) -> pathlib.Path | None:

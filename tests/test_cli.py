@@ -172,3 +172,18 @@ def test_host_device_pool_gives_xla_more_threads_than_devices(monkeypatch):
     monkeypatch.setenv("NPROC", "7")
     cli.host_device_pool()
     assert os.environ["NPROC"] == "7"
+
+
+def test_host_devices_per_core_forces_a_device_per_core_unless_flags_are_set(monkeypatch):
+    from mfneupan_jax import cli
+
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    monkeypatch.delenv("NPROC", raising=False)
+    monkeypatch.setenv("MFNEUPAN_SHARD_DEVICES", "3")
+    cli.host_devices_per_core()
+    assert "--xla_force_host_platform_device_count=3 " in os.environ["XLA_FLAGS"]
+    assert int(os.environ["NPROC"]) == (os.cpu_count() or 1) + 3
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
+    monkeypatch.delenv("NPROC")
+    cli.host_devices_per_core()
+    assert os.environ["XLA_FLAGS"] == "--xla_cpu_multi_thread_eigen=false" and "NPROC" not in os.environ

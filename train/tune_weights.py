@@ -38,14 +38,9 @@ import os
 # rollouts are sharded over the local devices: a CPU host gets one device per core
 # (MFNEUPAN_SHARD_DEVICES=N: N devices; an explicit XLA_FLAGS wins; hosts with GPUs use those).
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-if "XLA_FLAGS" not in os.environ:
-    _cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-    _n = int(os.environ.get("MFNEUPAN_SHARD_DEVICES", _cores))
-    os.environ["XLA_FLAGS"] = ((f"--xla_force_host_platform_device_count={_n} " if _n > 1 else "")
-                               + "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
 from mfneupan_jax import cli  # noqa: E402 - XLA reads its flags at the first computation
 
-cli.host_device_pool()  # more XLA threads than forced host devices
+cli.host_devices_per_core()  # one device per core, and the thread pool they need
 
 import csv  # noqa: E402
 import json  # noqa: E402
@@ -182,14 +177,8 @@ def _scene_setup(raw: dict, planner_raw: dict, name: str, multi: bool, loss_cfg,
     eval_scenes = mjx_env.random_scenes(jax.random.fold_in(jax.random.PRNGKey(tune.seed), 1_000_000),
                                         scene_cfg, tune.eval_batch, robot)
 
-    def held_out(theta, flat_losses, chunk):
-        n = tune.eval_batch
-        parts = []
-        for i in range(0, n, chunk):
-            idx = np.minimum(np.arange(i, i + chunk), n - 1)  # pad with the last scene
-            parts.append(flat_losses(jnp.broadcast_to(theta, (chunk,) + theta.shape),
-                                     jax.tree.map(lambda a: a[idx], eval_scenes)))  # noqa: B023
-        losses, recs = jax.tree.map(lambda *a: jnp.concatenate(a, 0)[:n], *parts)
+    def held_out(theta, flat_losses):
+        losses, recs = flat_losses(jnp.broadcast_to(theta, (tune.eval_batch,) + theta.shape), eval_scenes)
         metrics = mjx_env.episode_metrics(recs, scene_cfg)
         per_scene = {k: [None if not np.isfinite(x) else float(x) for x in v.astype(np.float64)]
                      if v.dtype.kind == "f" else v.tolist() for k, v in metrics.items()}
@@ -253,8 +242,8 @@ def _world_setup(raw: dict, planner_raw: dict, name: str, loss_cfg, tune) -> dic
                                          params_argument=True)
     eval_seeds = list(range(int(raw["eval_seed_start"]), int(raw["eval_seed_start"]) + tune.eval_batch))
 
-    def held_out(theta, flat_losses, chunk):
-        del flat_losses, chunk
+    def held_out(theta, flat_losses):
+        del flat_losses  # whole episodes, in the batch engine
         params = _host(base._replace(weights=with_log_weights(base.weights, tune.names, theta)))
         res = runner(keys(eval_seeds), params)
         eps = mjx_world.episode_dicts(res, eval_seeds, 0.1, route_len)
@@ -433,7 +422,7 @@ def main(cfg: DictConfig) -> dict:
         log.info("resuming %s at iteration %d", raw["resume"], start_it)
     else:
         log.info("compiling the held-out episodes")
-        before, before_scenes = setup["held_out"](theta0, flat_losses, chunk)
+        before, before_scenes = setup["held_out"](theta0, flat_losses)
     bar = tqdm(range(start_it, tune.iterations), desc="tuning (compiling...)", unit="it",
                disable=not raw["progress_bar"], initial=start_it, total=tune.iterations)
     for it in bar:
@@ -473,7 +462,7 @@ def main(cfg: DictConfig) -> dict:
         tmp.replace(out_dir / "checkpoint.pkl")
     bar.close()
     log.info("scoring the held-out scenes with the weights found")
-    after, after_scenes = setup["held_out"](theta, flat_losses, chunk)
+    after, after_scenes = setup["held_out"](theta, flat_losses)
     seconds = time.perf_counter() - t0
     gained = int(np.sum(np.array(after_scenes["success"]) & ~np.array(before_scenes["success"])))
     lost = int(np.sum(np.array(before_scenes["success"]) & ~np.array(after_scenes["success"])))
