@@ -56,12 +56,15 @@ def _abs(path: str, base: pathlib.Path) -> pathlib.Path:
     return p if p.is_absolute() else base / p
 
 
-def unavailable(planner: str) -> str | None:
-    """Why planner option ``planner`` cannot run here (``None``: it can)."""
+def unavailable(planner: str, cfg: dict | None = None) -> str | None:
+    """Why planner option ``planner`` cannot run here (``None``: it can). With its composed config
+    ``cfg``, the controller it names (``controller:``, as in the tuner's presets; else ``planner``)
+    must be registered."""
     if not (PLANNER_DIR / f"{planner}.yaml").is_file():
         return f"no configs/planner/{planner}.yaml"
-    if planner not in sim.CONTROLLERS:
-        return f"no controller registered as {planner!r}"
+    controller = sim.controller_name(None, cfg or {}, planner)
+    if controller not in sim.CONTROLLERS:
+        return f"no controller registered as {controller!r}"
     return None
 
 
@@ -134,11 +137,13 @@ def main(cfg: DictConfig) -> dict:
     for v in used:
         spec = variants[v]
         reason = unavailable(str(spec["planner"]))
+        cfg = None if reason else planner_config(str(spec["planner"]), [str(o) for o in spec.get("overrides") or []])
+        reason = reason or unavailable(str(spec["planner"]), cfg)
         if reason:
             skipped[v] = reason
             log.warning("variant %s left out: %s", v, reason)
             continue
-        composed[v] = planner_config(str(spec["planner"]), [str(o) for o in spec.get("overrides") or []])
+        composed[v] = cfg
 
     seeds = list(range(int(raw["seed_start"]), int(raw["seed_start"]) + int(raw["episodes"])))
     settings = {"max_steps": int(raw["max_steps"]), "arrive_threshold": float(raw["arrive_threshold"]),
@@ -148,7 +153,8 @@ def main(cfg: DictConfig) -> dict:
     def config_of(case, v):
         if v not in composed:
             return None
-        return str(variants[v]["planner"]), sim.with_route_settings(composed[v], routes[case])
+        name = sim.controller_name(None, composed[v], str(variants[v]["planner"]))
+        return name, sim.with_route_settings(composed[v], routes[case])
 
     cells_needed, cell_of = paper.plan_cells(tables, config_of)
     jobs = [{**c, "overrides": {v: [str(o) for o in variants[v].get("overrides") or []] for v in c["variants"]},

@@ -219,6 +219,19 @@ def _run(*args, cwd):
                           capture_output=True, text=True, cwd=cwd, check=False)
 
 
+def test_unavailable_reads_the_controller_a_preset_names():
+    """A preset that extends another and names its controller (the tuner's presets) runs as
+    that controller; an unregistered one is left out with the reason."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("paper_tables", ROOT / "eval" / "paper_tables.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.unavailable("no_such_preset") == "no configs/planner/no_such_preset.yaml"
+    assert mod.unavailable("mfneupan") is None
+    assert mod.unavailable("mfneupan", {"controller": "mfneupan"}) is None
+    assert mod.unavailable("mfneupan", {"controller": "nope"}) == "no controller registered as 'nope'"
+
+
 @pytest.mark.parametrize("args, key", [(["workers=-2"], "workers=-2")])
 def test_bad_values_fail_with_one_line(tmp_path, args, key):
     """The entry point's error line (the checks themselves, unknown cases included:
