@@ -21,7 +21,8 @@ Problem (``q_s`` scalar or per coordinate, ``*`` elementwise)::
     g_{t,i} = lam_{t,i}^T (p_t - o_{t,i}) + lam_th_{t,i} (th_t - th_bar_t) - mu_h_{t,i} - d_t
     s.t. s_{k+1} = A_k s_k + B_k u_k + c_k   (linearized unicycle about (s_bar, u_bar)),  s_0 given,
          u_min <= u_k <= u_max,  |u_0 - u_prev| <= a_max dt,  |u_{k+1} - u_k| <= a_max dt,
-         d_min <= d_t <= d_max.
+         d_min <= d_t <= d_max
+    (the ``u_0`` rate row only with ``first_rate``; the reference NeuPAN has none).
 
 Method
 ------
@@ -104,6 +105,10 @@ class NRMPConfig:
       max_points: ``K``, obstacle points per horizon step (padded with a mask).
       u_min, u_max: control box ``[v, w]``; ``u_min[0]`` is the reverse-speed limit.
       a_max: acceleration limits ``[a_v, a_w]``; the rate bound per step is ``a_max * dt``.
+      first_rate: rate-limit ``u_0`` against ``u_prev`` (the last executed action). ``False``:
+        only consecutive controls of the plan are rate-limited, as in the reference NeuPAN,
+        whose first control may jump anywhere in the box (its row stays, with a bound the box
+        makes redundant, so the problem's shapes do not change).
       iterations: ADMM iteration budget (split evenly over ``stages``; see ``early_exit``).
       stages: number of rho-adaptation/refactorization stages (``iterations % stages == 0``).
       rho: initial ADMM penalty for constraint rows (scaled space).
@@ -137,6 +142,7 @@ class NRMPConfig:
     u_min: tuple[float, float] = (-1.0, -3.0)
     u_max: tuple[float, float] = (8.0, 3.0)
     a_max: tuple[float, float] = (8.0, 3.0)
+    first_rate: bool = True
     iterations: int = 400
     stages: int = 8
     rho: float = 0.1
@@ -328,6 +334,9 @@ def _build_qp(cfg: NRMPConfig, weights: NRMPWeights, problem: NRMPProblem) -> _Q
     umin = jnp.tile(jnp.asarray(cfg.u_min, dtype), T)
     umax = jnp.tile(jnp.asarray(cfg.u_max, dtype), T)
     da = jnp.tile(jnp.asarray(cfg.a_max, dtype) * cfg.dt, T)
+    if not cfg.first_rate:  # |u_0 - u_prev| <= (u_max - u_min) + 1 never binds inside the box
+        span = jnp.asarray(cfg.u_max, dtype) - jnp.asarray(cfg.u_min, dtype) + 1.0
+        da = da.at[:2].set(span)
     u_prev_pad = jnp.concatenate([problem.u_prev.astype(dtype), jnp.zeros((2 * T - 2,), dtype)])
     lo_box = jnp.concatenate([umin, u_prev_pad - da, jnp.full((T,), f(weights.d_min), dtype)])
     hi_box = jnp.concatenate([umax, u_prev_pad + da, jnp.full((T,), f(weights.d_max), dtype)])

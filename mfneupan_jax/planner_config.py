@@ -37,6 +37,10 @@ class PlannerConfig:
       max_speed: ``[v, w]`` upper bounds; ``-max_speed[1]`` is the lower bound of ``w``.
       max_reverse_speed: lower bound of ``v`` is ``-max_reverse_speed`` (>= 0).
       max_accel: ``[a_v, a_w]``; per-step rate limit ``max_accel * dt``.
+      limit_first_accel: the plan's first control is rate-limited against the last executed
+        action (``False``: only consecutive plan controls are, as in the reference NeuPAN, whose
+        command may change at once anywhere in the speed box; IR-SIM's robot has no
+        acceleration limit of its own).
       dune_max_num: ``N_d``, points kept for DUNE (the ``N_d`` nearest the robot beyond).
       nrmp_max_num: ``K``, points per horizon step in NRMP.
       dune_candidate_factor: ``0`` (default): DUNE runs on all ``N_d`` points of every horizon
@@ -102,6 +106,7 @@ class PlannerConfig:
     max_speed: tuple[float, float] = (8.0, 3.0)
     max_reverse_speed: float = 0.3
     max_accel: tuple[float, float] = (8.0, 3.0)
+    limit_first_accel: bool = True
     dune_max_num: int = 100
     nrmp_max_num: int = 10
     dune_candidate_factor: int = 0
@@ -231,6 +236,7 @@ class PlannerConfig:
             u_min=(-float(self.max_reverse_speed), -float(self.max_speed[1])),
             u_max=(self.speed_limit, float(self.max_speed[1])),
             a_max=(float(self.max_accel[0]), float(self.max_accel[1])),
+            first_rate=bool(self.limit_first_accel),
             # The NRMP stages stop at the exit (under vmap: once the batch has), and reverse mode
             # differentiates the accepted KKT point implicitly (nrmp.solve)
             stage_loop="while",

@@ -56,7 +56,8 @@ def cvxpy_solve(cfg, w, pb):
     cons = [s[0] == np.asarray(pb.s0, float)]
     cons += [s[k + 1] == A[k] @ s[k] + B[k] @ u[k] + c[k] for k in range(T)]
     cons += [u >= umin[None], u <= umax[None]]
-    cons += [cp.abs(u[0] - np.asarray(pb.u_prev, float)) <= da]
+    if cfg.first_rate:
+        cons += [cp.abs(u[0] - np.asarray(pb.u_prev, float)) <= da]
     cons += [cp.abs(u[1:] - u[:-1]) <= da[None]]
     cons += [d >= float(w.d_min), d <= float(w.d_max)]
     qs = np.broadcast_to(np.asarray(w.q_s, float), (3,))
@@ -327,6 +328,25 @@ def test_masked_nan_points_do_not_propagate(jsolve):
         assert np.all(np.isfinite(np.asarray(leaf, float)))
     np.testing.assert_allclose(np.asarray(sol.u), np.asarray(clean.u), atol=1e-6)
     # (gradients through NaN-padded slots: the finite-difference test below pads with NaN)
+
+
+def test_first_control_free_of_the_rate_bound_matches_cvxpy():
+    """``first_rate=False`` (the reference NeuPAN's NRMP): no rate row between ``u_prev`` and
+    ``u_0``. From rest towards a fast reference the first control jumps past ``a_max dt`` and
+    matches the cvxpy model without that row; the later rate rows still hold."""
+    cfg = dataclasses.replace(CFG, first_rate=False)
+    rng = np.random.default_rng(77)
+    pbs = [make_instance(rng, cfg, f) for f in ("accel", "accel", "mixed", "obstacles")]
+    sol = vsolve(cfg, WEIGHTS, stack(pbs))
+    da = np.array(cfg.a_max) * cfg.dt
+    for i, pb in enumerate(pbs):
+        val, s, u, d = cvxpy_solve(cfg, WEIGHTS, pb)
+        ours = np.asarray(sol.u[i])
+        assert abs(float(sol.stats.objective[i]) - val) / max(abs(val), 1.0) <= 1e-3
+        assert np.max(np.abs(ours - u)) <= 1e-2
+        assert np.all(np.abs(np.diff(ours, axis=0)) <= da[None] + 1e-3)
+    for i in (0, 1):  # from rest: v_0 beyond the bound the default would keep
+        assert float(sol.u[i, 0, 0]) - float(pbs[i].u_prev[0]) > 2 * da[0]
 
 
 def test_no_obstacles_pure_tracking(jsolve):

@@ -7,6 +7,7 @@ ref_speed: 4.0              # m/s along the route
 max_speed: [8.0, 3.0]       # [v m/s, w rad/s] upper bounds
 max_reverse_speed: 0.3      # m/s; the lidar sees only the front: reversing stays slow (blind)
 max_accel: [8.0, 3.0]       # [m/s^2, rad/s^2]
+limit_first_accel: true     # the plan's first control rate-limited against the last action too
 dune_max_num: 100           # points kept for DUNE (the nearest valid ones)
 nrmp_max_num: 10            # K, points per horizon step in NRMP
 dune_candidate_factor: 0    # 0: DUNE on all dune_max_num points per step; c > 0: on the c*K nearest (same selection, faster)

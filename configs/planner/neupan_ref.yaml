@@ -1,5 +1,6 @@
 # The reference NeuPAN's behaviour, as a faithful single-frame baseline: the same NRMP problem
-# (position-only obstacle rows), the full speed box (reversing as fast as driving forward), no
+# (position-only obstacle rows, no rate bound between the last action and the plan's first
+# control), the full speed box (reversing as fast as driving forward), no
 # speed cap above ref_speed, no stall policy or detour, and the reference's stop rule. With a
 # route file (route=.../reference_planner.yaml) that file's weights and MPC settings are used;
 # command-line overrides win. planner=neupan keeps this project's improvements.
@@ -7,6 +8,7 @@ defaults:
   - neupan
   - _self_
 max_reverse_speed: 8.0      # = max_speed[0]: the full speed box
+limit_first_accel: false    # only consecutive plan controls are rate-limited: the command may jump within the box
 ref_speed_margin: null      # no cap above ref_speed (max_speed only)
 heading_sensitivity: false  # position-only obstacle rows
 stall_policy: false         # no restarts, margin relaxation, detour or line-of-sight headings
