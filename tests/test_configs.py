@@ -36,6 +36,20 @@ def test_every_planner_option_builds_its_controller(planner):
     assert hasattr(ctrl, "act") and hasattr(ctrl, "reset")
 
 
+def test_reference_preset_follows_the_reference_rules():
+    """planner=neupan_ref: the reference NeuPAN's NRMP (no rate row between the last action and
+    the first control, position-only rows, the full speed box) and its stop rule; neupan keeps
+    the rate row."""
+    ref = _compose("run_irsim", ["planner=neupan_ref"])
+    own = _compose("run_irsim", ["planner=neupan"])
+    ref_cfg = sim.make_controller("neupan_ref", ref["planner"], ref["robot"]).planner.cfg
+    own_cfg = sim.make_controller("neupan", own["planner"], own["robot"]).planner.cfg
+    assert not ref_cfg.limit_first_accel and not ref_cfg.nrmp_config.first_rate
+    assert own_cfg.limit_first_accel and own_cfg.nrmp_config.first_rate
+    assert ref_cfg.stop_policy == "stop" and not ref_cfg.heading_sensitivity and not ref_cfg.stall_policy
+    assert ref_cfg.nrmp_config.u_min[0] == -ref_cfg.max_speed[0]
+
+
 def test_static_preset_is_mfneupan_with_the_stall_break():
     base = _compose("run_irsim", ["planner=mfneupan"])
     cfg = _compose("run_irsim", ["planner=mfneupan_static"])
