@@ -137,13 +137,13 @@ def main(cfg: DictConfig) -> dict:
     for v in used:
         spec = variants[v]
         reason = unavailable(str(spec["planner"]))
-        cfg = None if reason else planner_config(str(spec["planner"]), [str(o) for o in spec.get("overrides") or []])
-        reason = reason or unavailable(str(spec["planner"]), cfg)
+        variant_cfg = None if reason else planner_config(str(spec["planner"]), [str(o) for o in spec.get("overrides") or []])
+        reason = reason or unavailable(str(spec["planner"]), variant_cfg)
         if reason:
             skipped[v] = reason
             log.warning("variant %s left out: %s", v, reason)
             continue
-        composed[v] = cfg
+        composed[v] = variant_cfg
 
     seeds = list(range(int(raw["seed_start"]), int(raw["seed_start"]) + int(raw["episodes"])))
     settings = {"max_steps": int(raw["max_steps"]), "arrive_threshold": float(raw["arrive_threshold"]),
