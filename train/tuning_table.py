@@ -7,7 +7,8 @@ Per run: the estimator, scenes and rollouts per iteration, the median seconds of
 after the first (which compiles), the median over iterations of ``max_k |g_k| / se_k`` (how far
 the estimate stands out of its own noise; CMA-ES has none), the weights before and after, and the
 held-out scenes before and after (success / collision / timeout) with the successes gained and
-lost and the exact McNemar p, and the mean path of the held-out successes before and after. Writes Markdown and a JSON of the rows, and prints the table.
+lost and the exact McNemar p, and the mean path of the held-out successes before and after.
+Writes Markdown and a JSON of the rows, and prints the table.
 """
 
 from __future__ import annotations
