@@ -14,7 +14,11 @@ episodes: 100          # seeds seed_start .. seed_start + episodes - 1 per cell 
 seed_start: 0
 max_steps: 2500        # a 97.5 m route at 4 m/s is 250-400 steps; detours and waits take more
 arrive_threshold: 0.1  # success radius around the route end (m), as run_irsim.py
-workers: 1             # processes running cells in parallel (spawned; results identical to 1)
+workers: 1             # processes running cells in parallel (spawned; results identical to 1; engine=irsim)
+engine: irsim          # irsim (IR-SIM, one step at a time) | mjx (eval/run_batch.py's batch engine: faster;
+                       # a seed draws a different scene than in IR-SIM, the same for every planner)
+batch: 16              # engine=mjx: episodes side by side (slots over the host's devices)
+chunk: 128             # engine=mjx: episodes per compiled call
 confidence: 0.95       # Wilson and bootstrap intervals
 n_boot: 2000           # bootstrap resamples (seeded: deterministic)
 out_dir: null          # default: the hydra run directory

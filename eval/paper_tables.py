@@ -1,7 +1,8 @@
-"""The paper's Tables I-III (MfNeuPAN Sec. IV-A) on its four test cases, in IR-SIM (CPU).
+"""The paper's Tables I-III (MfNeuPAN Sec. IV-A) on its four test cases, in IR-SIM (CPU) or MJX.
 
     python eval/paper_tables.py                                  # 100 seeds per cell
     python eval/paper_tables.py workers=2 episodes=20 out_dir=results/paper
+    python eval/paper_tables.py engine=mjx                       # the batch engine (faster)
     python eval/paper_tables.py episodes=1 max_steps=5 'tables.I.cases=[case1]'
 
 Table I: single frame (``neupan_ref``) vs multi-frame (``mfneupan``); Table II: ``mfneupan`` with
@@ -10,7 +11,9 @@ RDA planner is left out). Tables, cases (``configs/suite/paper.yaml``) and plann
 config lists (``configs/paper_tables.yaml``); a variant whose planner is not available is left
 out with a note. Each (case, variant) cell runs once over seeds ``seed_start ..``, however many
 tables show it; ``workers=N`` runs cells in N spawned processes, each building its own
-controller (the episodes are the same as with one). Per cell: outcomes with Wilson intervals,
+controller (the episodes are the same as with one). ``engine=mjx`` runs each cell's episodes in the
+batch engine instead (``eval/run_batch.py``: ``batch`` slots, one host device per core, in one
+spawned process); a seed there draws a different scene than IR-SIM's, the same for every planner. Per cell: outcomes with Wilson intervals,
 the successes' mean path with a bootstrap interval, the paper's number beside it; per pair of a
 table's planners: McNemar p and the path ratio on the seeds both complete
 (``mfneupan_jax.sim.paper``). Writes ``paper_tables.json`` (every episode), ``paper_tables.md``
@@ -21,10 +24,19 @@ from __future__ import annotations
 
 import os
 
-# One XLA/BLAS thread per process: set before jax/numpy are imported (as run_irsim.py).
+# One XLA/BLAS thread per process: set before jax/numpy are imported (as run_irsim.py). The
+# engine=mjx worker (a spawned process, _BATCH_CHILD set) gets one host device per core instead,
+# as eval/run_batch.py.
+_BATCH_CHILD = "MFNEUPAN_PAPER_TABLES_BATCH_CHILD"
+_USER_XLA_FLAGS = os.environ.get("XLA_FLAGS")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
 os.environ.setdefault("MPLBACKEND", "Agg")
+if os.environ.get(_BATCH_CHILD) == "1":
+    from mfneupan_jax import cli as _cli  # noqa: E402 - does not import jax
+
+    _cli.host_devices_per_core()
+else:
+    os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
 
 import json  # noqa: E402
 import logging  # noqa: E402
@@ -33,6 +45,8 @@ import pathlib  # noqa: E402
 import queue as queue_lib  # noqa: E402
 import shlex  # noqa: E402
 import time  # noqa: E402
+
+import importlib.util  # noqa: E402
 
 import hydra  # noqa: E402
 from hydra.core.hydra_config import HydraConfig  # noqa: E402
@@ -78,10 +92,34 @@ def planner_config(planner: str, overrides: list[str]) -> dict:
     return OmegaConf.to_container(cfg.planner, resolve=True)
 
 
+def _run_batch_module():
+    """eval/run_batch.py as a module (the batch engine's ``run``)."""
+    spec = importlib.util.spec_from_file_location("mfneupan_run_batch", ROOT / "eval" / "run_batch.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def run_cell(job: dict, on_step=None, on_episode=None) -> dict:
-    """The episodes of one cell with a controller built for it -> {episodes, summary, wall_s}."""
+    """The episodes of one cell with a controller built for it -> {episodes, summary, wall_s}.
+    ``job["engine"]``: ``irsim`` (``sim.run_episodes``, one step at a time) or ``mjx`` (the
+    batch engine, ``eval/run_batch.py``'s ``run``: ``job["batch"]`` slots over the local devices)."""
     t0 = time.perf_counter()
     route = sim.load_route(job["route"]) if job["route"] else None
+    if job.get("engine", "irsim") == "mjx":
+        def on_chunk(eps):
+            if on_step is not None:
+                on_step(None)  # the first chunk returned: compiled
+            for ep in eps:
+                if on_episode is not None:
+                    on_episode(ep)
+
+        report = _run_batch_module().run(
+            job["world"], route, job["controller"], job["planner"], job["robot"], job["seeds"],
+            int(job["batch"]), int(job["settings"]["max_steps"]), float(job["settings"]["arrive_threshold"]),
+            progress_bar=False, chunk=int(job["chunk"]), on_chunk=on_chunk)
+        report["wall_s"] = time.perf_counter() - t0
+        return report
     report = sim.run_episodes(
         job["world"], sim.ControllerSpec(job["controller"], job["planner"], job["robot"]),
         job["seeds"], route, sim.EpisodeSettings(**job["settings"]),
@@ -127,6 +165,12 @@ def main(cfg: DictConfig) -> dict:
         cli.number(raw, key, **kw)
     if not raw["confidence"] < 1:
         raise cli.UserError(f"confidence={raw['confidence']!r}: expected a number in (0, 1)")
+    engine = str(raw["engine"])
+    if engine not in ("irsim", "mjx"):
+        raise cli.UserError(f"engine={engine!r}: expected irsim or mjx")
+    if engine == "mjx":
+        for key in ("batch", "chunk"):
+            cli.number(raw, key, integer=True, minimum=1)
     worlds = {w["name"]: w for w in raw["suite"]["worlds"]}
     variants = raw["variants"] or {}
     tables = paper.check_tables(raw["tables"] or {}, worlds, variants)
@@ -159,10 +203,16 @@ def main(cfg: DictConfig) -> dict:
     cells_needed, cell_of = paper.plan_cells(tables, config_of)
     jobs = [{**c, "overrides": {v: [str(o) for o in variants[v].get("overrides") or []] for v in c["variants"]},
              "world": str(sim.resolve_world(_abs(worlds[c["case"]]["world"], ROOT), ROOT / "configs" / "worlds")),
-             "route": routes[c["case"]], "robot": raw["robot"], "seeds": seeds, "settings": settings}
+             "route": routes[c["case"]], "robot": raw["robot"], "seeds": seeds, "settings": settings,
+             "engine": engine, "batch": raw.get("batch"), "chunk": raw.get("chunk")}
             for c in cells_needed]
     for ctrl, pcfg in {(j["controller"], json.dumps(j["planner"], sort_keys=True)): None for j in jobs}:
-        sim.ControllerSpec(ctrl, json.loads(pcfg), raw["robot"]).build()  # config errors surface now
+        if engine == "mjx":  # config errors, and controllers the batch engine does not run, surface now
+            from mfneupan_jax.sim import mjx_world  # noqa: PLC0415
+
+            mjx_world.batch_planner(ctrl, json.loads(pcfg), raw["robot"])
+        else:
+            sim.ControllerSpec(ctrl, json.loads(pcfg), raw["robot"]).build()  # config errors surface now
 
     out_dir = _abs(raw["out_dir"], pathlib.Path(get_original_cwd())) if raw["out_dir"] else pathlib.Path(
         HydraConfig.get().runtime.output_dir)
@@ -186,15 +236,32 @@ def main(cfg: DictConfig) -> dict:
         bar.update(1)
         bar.set_postfix(case=jobs[index]["case"], planner="/".join(jobs[index]["variants"]), last=result)
 
-    workers = min(int(raw["workers"]), max(1, len(jobs)))
+    # engine=mjx: one spawned process runs the cells one after another, its episodes batched over
+    # one host device per core (set before its jax starts)
+    workers = 1 if engine == "mjx" else min(int(raw["workers"]), max(1, len(jobs)))
     results: list[dict] = [None] * len(jobs)
-    if workers == 1:
+    if workers == 1 and engine == "irsim":
         for i, job in enumerate(jobs):
             results[i] = run_cell(job, on_step, lambda ep, i=i: on_outcome(outcome(ep), i))
     else:
         ctx = multiprocessing.get_context("spawn")
         events = ctx.Queue()
-        with ctx.Pool(workers, initializer=_init_worker, initargs=(events,)) as pool:
+        saved = {k: os.environ.get(k) for k in ("XLA_FLAGS", _BATCH_CHILD)}
+        if engine == "mjx":
+            os.environ[_BATCH_CHILD] = "1"
+            if _USER_XLA_FLAGS is None:
+                os.environ.pop("XLA_FLAGS", None)
+            else:
+                os.environ["XLA_FLAGS"] = _USER_XLA_FLAGS
+        try:
+            pool = ctx.Pool(workers, initializer=_init_worker, initargs=(events,))
+        finally:
+            for k, val in saved.items():
+                if val is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = val
+        with pool:
             pending = [pool.apply_async(_worker_cell, (i, job)) for i, job in enumerate(jobs)]
             while True:
                 try:
@@ -221,7 +288,7 @@ def main(cfg: DictConfig) -> dict:
     for job, rep in zip(jobs, results):
         s = rep["summary"]
         cells.append({**{k: job[k] for k in ("case", "variants", "controller", "overrides", "world", "route",
-                                              "planner", "seeds")},
+                                              "planner", "seeds", "engine")},
                       "wall_s": rep["wall_s"], "s_per_episode": rep["wall_s"] / max(1, len(job["seeds"])),
                       "step_ms_median": s.get("step_ms_median"), "step_ms_p95": s.get("step_ms_p95"),
                       "summary": s, "episodes": rep["episodes"]})
@@ -245,13 +312,18 @@ def main(cfg: DictConfig) -> dict:
     md = [f"# The paper's Table(s) {names} on suite `{raw['suite']['name']}`", "",
           f"{len(seeds)} seeds per cell ({seeds[0]}..{seeds[-1]}), max_steps {settings['max_steps']}, "
           f"success within {settings['arrive_threshold']} m of the route end without a collision; "
-          f"route optimum {paper.ROUTE_OPTIMUM_M} m. Paper values: path length (m) or {paper.FAIL}.", ""]
+          f"route optimum {paper.ROUTE_OPTIMUM_M} m. Paper values: path length (m) or {paper.FAIL}.",
+          "", ("Simulator: IR-SIM." if engine == "irsim" else
+               "Simulator: the MJX batch engine (`eval/run_batch.py`; a seed draws a different scene "
+               "than in IR-SIM, the same one for every planner)."), ""]
     for t, r in zip(tables, results_tables):
         vs = list(dict.fromkeys(col["variant"] for col in t["columns"]))
         notes = ["Planners: " + "; ".join(composition(v) for v in vs) + "."]
         notes += [f"`{v}` is left out: {skipped[v]}." for v in vs if v in skipped]
         md += [paper.markdown_table(r, command, notes), ""]
-    md += ["### Run time", "", f"`{command}`: {run_time:.0f} s wall in all, {workers} worker(s), "
+    where = (f"{workers} worker(s)" if engine == "irsim" else
+             f"the MJX batch engine ({raw['batch']} slots over the host's devices)")
+    md += ["### Run time", "", f"`{command}`: {run_time:.0f} s wall in all, {where}, "
            f"{sim.cpu_name() or 'unknown CPU'}.", "",
            "| case | planner(s) | episodes | steps | wall s | s per episode | planner step ms median "
            "| first step s (compile) |",
@@ -263,7 +335,7 @@ def main(cfg: DictConfig) -> dict:
                   f"| {sum(e['steps'] for e in c['episodes'])} | {c['wall_s']:.0f} | {c['s_per_episode']:.1f} "
                   f"| {ms} | {'-' if first is None else f'{first / 1e3:.1f}'} |")
     (out_dir / "paper_tables.md").write_text("\n".join(md) + "\n")
-    report = {"command": command, "run_time_s": run_time, "workers": workers,
+    report = {"command": command, "run_time_s": run_time, "workers": workers, "engine": engine,
               "settings": {"seeds": seeds, **settings, "confidence": conf, "n_boot": n_boot,
                            "suite": raw["suite"], "variants": variants, "robot": raw["robot"]},
               "skipped": skipped, "tables": results_tables, "cells": cells,

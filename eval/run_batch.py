@@ -53,9 +53,11 @@ def _abs(path: str) -> pathlib.Path:
 
 def run(world, route, name: str, planner_cfg: dict, robot_cfg: dict, seeds: list[int], batch: int,
         max_steps: int, arrive_threshold: float, devices: int | None = None,
-        record_trajectory: bool = False, progress_bar: bool = True, chunk: int = 128) -> dict:
+        record_trajectory: bool = False, progress_bar: bool = True, chunk: int = 128,
+        on_chunk=None) -> dict:
     """Runs ``seeds`` through ``batch`` slots, about ``chunk`` episodes per compiled call
-    -> ``{"episodes", "summary", "timing"}``."""
+    -> ``{"episodes", "summary", "timing"}``. ``on_chunk(episodes)``: called with each chunk's
+    episode dicts as they come (``eval/paper_tables.py``'s progress)."""
     import jax  # noqa: PLC0415
     import jax.numpy as jnp  # noqa: PLC0415
     import numpy as np  # noqa: PLC0415
@@ -99,6 +101,8 @@ def run(world, route, name: str, planner_cfg: dict, robot_cfg: dict, seeds: list
         eps = mjx_world.episode_dicts(res, pad, arrive_threshold, _polyline_length(full.waypoints),
                                       record_trajectory, full.waypoints)[: len(part)]
         episodes += eps
+        if on_chunk is not None:
+            on_chunk(eps)
         bar.update(len(part))
         bar.set_postfix(ok=sum(e["success"] for e in episodes), coll=sum(e["collision"] for e in episodes))
     bar.close()

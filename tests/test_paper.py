@@ -232,7 +232,7 @@ def test_unavailable_reads_the_controller_a_preset_names():
     assert mod.unavailable("mfneupan", {"controller": "nope"}) == "no controller registered as 'nope'"
 
 
-@pytest.mark.parametrize("args, key", [(["workers=-2"], "workers=-2")])
+@pytest.mark.parametrize("args, key", [(["workers=-2"], "workers=-2"), (["engine=gazebo"], "engine=")])
 def test_bad_values_fail_with_one_line(tmp_path, args, key):
     """The entry point's error line (the checks themselves, unknown cases included:
     test_check_tables_and_plan_cells)."""
@@ -261,3 +261,21 @@ def test_paper_tables_end_to_end(tmp_path):
     assert "### Table III" in md and report["command"] in md and "RDA Planner" in md
     assert report["command"].startswith("python eval/paper_tables.py episodes=1 max_steps=5")
     assert (out / "paper_tables.png").stat().st_size > 1000
+
+
+@pytest.mark.slow  # compiles DWA's batched episode
+def test_paper_tables_on_the_batch_engine(tmp_path):
+    """engine=mjx: the cell's episodes come from the batch engine (its per-episode keys), run in
+    the spawned process with a host device per core, and the tables say which simulator ran."""
+    out = tmp_path / "out"
+    res = _run("engine=mjx", "batch=2", "episodes=2", "max_steps=5", "~tables.I", "~tables.II",
+               "tables.III.cases=[case1]", "tables.III.columns=[{variant:dwa,paper:DWA}]",
+               f"out_dir={out}", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    report = json.loads((out / "paper_tables.json").read_text())
+    (cell,) = report["cells"]
+    assert report["engine"] == "mjx" and cell["engine"] == "mjx"
+    assert [e["seed"] for e in cell["episodes"]] == [0, 1]
+    assert all(e["steps"] == 5 and "rvo_overflow_steps" in e for e in cell["episodes"])
+    md = (out / "paper_tables.md").read_text()
+    assert "Simulator: the MJX batch engine" in md and "2 slots" in md
