@@ -201,6 +201,7 @@ class NRMPProblem(NamedTuple):
     weights: jax.Array  # (T, K)
     mask: jax.Array  # (T, K) bool
     lam_th: jax.Array | None = None  # (T, K) d(estimate)/d(th) at s_bar_t; None = 0
+    v_min: jax.Array | None = None  # () lower bound of v this step, raised over u_min[0]; None = u_min[0]
 
 
 class NRMPStats(NamedTuple):
@@ -332,6 +333,8 @@ def _build_qp(cfg: NRMPConfig, weights: NRMPWeights, problem: NRMPProblem) -> _Q
         axis=0,
     )
     umin = jnp.tile(jnp.asarray(cfg.u_min, dtype), T)
+    if problem.v_min is not None:  # this step's reverse bound (never below the config's)
+        umin = umin.at[0::2].set(jnp.maximum(umin[0::2], jnp.asarray(problem.v_min, dtype)))
     umax = jnp.tile(jnp.asarray(cfg.u_max, dtype), T)
     da = jnp.tile(jnp.asarray(cfg.a_max, dtype) * cfg.dt, T)
     if not cfg.first_rate:  # |u_0 - u_prev| <= (u_max - u_min) + 1 never binds inside the box

@@ -43,11 +43,12 @@ class PanResult(NamedTuple):
 
 
 def solve(cfg: "PlannerConfig", weights, dune: DuneParams, pose, u_prev, ref, world, step_valid,
-          pw, s_bar, u_bar, warm) -> PanResult:
+          pw, s_bar, u_bar, warm, v_min=None) -> PanResult:
     """Runs PAN from the nominal ``(s_bar, u_bar)`` and warm start (see the module docstring).
 
     ``weights``: the NRMP weights of this step (``d_max``, ``q_s`` possibly relaxed);
-    ``ref``: the reference (``s_ref``, ``v_ref``); ``u_prev``: the last executed action.
+    ``ref``: the reference (``s_ref``, ``v_ref``); ``u_prev``: the last executed action;
+    ``v_min``: this step's lower bound of ``v`` (``None``: the config's).
     """
     T, dt = cfg.receding, cfg.step_time
     ncfg = cfg.nrmp_config
@@ -106,6 +107,8 @@ def solve(cfg: "PlannerConfig", weights, dune: DuneParams, pose, u_prev, ref, wo
         extra = {}
         if cfg.heading_sensitivity and "lam_th" in nrmp_lib.NRMPProblem._fields:
             extra["lam_th"] = jnp.where(sel_mask, g, 0.0)
+        if v_min is not None:
+            extra["v_min"] = jnp.asarray(v_min, dtype)
         return nrmp_lib.NRMPProblem(
             s0=pose, s_bar=s_bar, u_bar=u_bar, s_ref=ref.s_ref, v_ref=ref.v_ref,
             u_prev=u_prev.astype(dtype), points=o, lam=lam, mu_h=mu_h,

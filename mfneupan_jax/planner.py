@@ -381,17 +381,26 @@ def _relaxed_weights(cfg: PlannerConfig, weights: PlannerWeights, relax) -> Plan
     return weights._replace(d_max=d_max, q_s=q_s)
 
 
+def _reverse_bound(cfg: PlannerConfig, pose, ref):
+    """The lower bound of ``v`` this step: ``-max_reverse_speed`` while the heading is within
+    ``reverse_heading_limit`` of the reference heading (of the first horizon step) or the route
+    end is within ``approach_radius`` (backing onto it over ground just crossed), else 0."""
+    err = jnp.abs(jnp.mod(pose[2] - ref.s_ref[1, 2] + jnp.pi, 2 * jnp.pi) - jnp.pi)
+    may = (err <= cfg.reverse_heading_limit) | (ref.remaining < cfg.approach_radius)
+    return jnp.where(may, -cfg.max_reverse_speed, 0.0).astype(pose.dtype)
+
+
 def _output_policy(cfg: PlannerConfig, dune: DuneParams, state: PlannerState, pose, inp: _Inputs,
-                   ref, stall, pan: pan_lib.PanResult, world, step_valid, seen_poses, seen_valid):
-    """Step 5: filter and clip NRMP's first control, then the guard or the escape / stop rule
-    (:mod:`mfneupan_jax.policies`). Returns ``(policies.Action, policies.StallBreak, arrived)``."""
+                   ref, stall, pan: pan_lib.PanResult, world, step_valid, seen_poses, seen_valid,
+                   v_lo):
+    """Step 5: filter and clip NRMP's first control (``v >= v_lo``), then the guard or the escape
+    / stop rule (:mod:`mfneupan_jax.policies`). Returns ``(policies.Action, policies.StallBreak,
+    arrived)``."""
     dtype = pose.dtype
     u_star = pan.sol.u[0]
     a = cfg.v_filter
     # The solver meets its bounds to its tolerance; the command meets them exactly.
-    v_out = jnp.clip(
-        a * state.last_action[0] + (1.0 - a) * u_star[0], -cfg.max_reverse_speed, cfg.speed_limit
-    )
+    v_out = jnp.clip(a * state.last_action[0] + (1.0 - a) * u_star[0], v_lo, cfg.speed_limit)
     w_out = jnp.clip(u_star[1], -cfg.w_clip, cfg.w_clip)
     action = jnp.stack([v_out, w_out]).astype(dtype)
     is_arrived = path_lib.arrived(
@@ -402,7 +411,7 @@ def _output_policy(cfg: PlannerConfig, dune: DuneParams, state: PlannerState, po
                                    inp.d_valid, is_arrived)
         act = policies.guard(cfg, dune, pose, action, pan.sol.u, pan.s_opt, pan.min_distance,
                              world, step_valid, ref.s_ref, seen_poses, seen_valid, brk.breaking,
-                             is_arrived)
+                             is_arrived, v_lo)
     else:
         brk = policies.StallBreak(state.stuck, state.break_left, jnp.zeros((), bool))
         act = policies.escape(cfg, dune, pose, action, pan.sol.u, pan.s_opt, pan.min_distance,
@@ -445,10 +454,12 @@ def step(
     s_bar, u_bar, warm = _warm_start(cfg, state, pose, stall.restart, dtype)
     world, step_valid = _moved_points(cfg, inp, dtype)
     weights = _relaxed_weights(cfg, params.weights, stall.relax)
+    v_lo = _reverse_bound(cfg, pose, ref)
     pan = pan_lib.solve(cfg, weights, dune, pose, state.last_action, ref, world, step_valid,
-                        inp.pw, s_bar, u_bar, warm)
+                        inp.pw, s_bar, u_bar, warm,
+                        v_min=None if cfg.reverse_heading_limit >= np.pi else v_lo)
     act, brk, is_arrived = _output_policy(cfg, dune, state, pose, inp, ref, stall, pan, world,
-                                          step_valid, seen_poses, seen_valid)
+                                          step_valid, seen_poses, seen_valid, v_lo)
 
     new_state = PlannerState(
         path=state.path, progress=ref.progress, u_bar=act.u_next, s_bar=act.s_next,

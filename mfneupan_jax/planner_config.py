@@ -36,6 +36,11 @@ class PlannerConfig:
       ref_speed: reference speed along the path (m/s).
       max_speed: ``[v, w]`` upper bounds; ``-max_speed[1]`` is the lower bound of ``w``.
       max_reverse_speed: lower bound of ``v`` is ``-max_reverse_speed`` (>= 0).
+      reverse_heading_limit: NRMP (and the stall break) may reverse only while the robot's
+        heading is within this angle (rad) of the reference heading; beyond it the lower bound
+        of ``v`` is 0, and the robot turns toward the route instead of driving back along it
+        blind (the lidar sees the front). Within ``approach_radius`` of the route end it may
+        always reverse. ``pi``: always (the reference NeuPAN's rule).
       max_accel: ``[a_v, a_w]``; per-step rate limit ``max_accel * dt``.
       limit_first_accel: the plan's first control is rate-limited against the last executed
         action (``False``: only consecutive plan controls are, as in the reference NeuPAN, whose
@@ -105,6 +110,7 @@ class PlannerConfig:
     ref_speed: float = 4.0
     max_speed: tuple[float, float] = (8.0, 3.0)
     max_reverse_speed: float = 0.3
+    reverse_heading_limit: float = math.pi
     max_accel: tuple[float, float] = (8.0, 3.0)
     limit_first_accel: bool = True
     dune_max_num: int = 100
@@ -169,6 +175,8 @@ class PlannerConfig:
             raise ValueError("receding must be >= 1 and step_time > 0")
         if self.max_reverse_speed < 0 or min(self.max_speed) <= 0 or min(self.max_accel) <= 0:
             raise ValueError("max_speed and max_accel must be positive, max_reverse_speed >= 0")
+        if not 0 <= self.reverse_heading_limit <= math.pi:
+            raise ValueError(f"reverse_heading_limit must lie in [0, pi], got {self.reverse_heading_limit}")
         if self.dune_max_num < 1 or self.nrmp_max_num < 1 or self.max_input_points < 1:
             raise ValueError("dune_max_num, nrmp_max_num and max_input_points must be >= 1")
         if self.nrmp_max_num > self.dune_max_num:

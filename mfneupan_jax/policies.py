@@ -355,10 +355,12 @@ class Action(NamedTuple):
 
 
 def guard(cfg: "PlannerConfig", dune: DuneParams, pose, action, u_opt, s_opt, min_distance,
-          world, step_valid, s_ref, seen_poses, seen_valid, breaking, is_arrived) -> Action:
+          world, step_valid, s_ref, seen_poses, seen_valid, breaking, is_arrived,
+          v_lo=None) -> Action:
     """The guard ("Stop / escape policy"): the executed plan checked over the next
     ``guard_horizon`` steps against the points moved by ``t dt v``; a plan that comes closer than
-    ``guard_threshold`` is replaced by the best of a grid of constant controls."""
+    ``guard_threshold`` is replaced by the best of a grid of constant controls. ``v_lo``: the
+    step's reverse bound for the stall break's candidates (default ``-max_reverse_speed``)."""
     T, dt = cfg.receding, cfg.step_time
     dtype = action.dtype
     thr = cfg.collision_threshold
@@ -392,7 +394,8 @@ def guard(cfg: "PlannerConfig", dune: DuneParams, pose, action, u_opt, s_opt, mi
         choice = guard_choice(cfg, clear, gap, margin)
         if cfg.stall_break_time > 0:
             # (moving, and reversing no faster than NRMP may: a break backs away blind)
-            moves = (cands[:, 0] != 0.0) & (cands[:, 0] >= -cfg.max_reverse_speed)
+            lo = -cfg.max_reverse_speed if v_lo is None else v_lo
+            moves = (cands[:, 0] != 0.0) & (cands[:, 0] >= lo)
             moves = jnp.concatenate([jnp.zeros((1,), bool), moves])
             eligible = moves & (clear >= cfg.guard_threshold)
             pick = jnp.argmax(jnp.where(eligible, clear, -jnp.inf))

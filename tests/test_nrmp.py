@@ -153,9 +153,10 @@ def make_instance(rng, cfg, family, heading=False):
 
 def to_jax(pb, dtype=jnp.float32):
     return pb._replace(
-        **{f: jnp.asarray(getattr(pb, f), dtype) for f in pb._fields if f not in ("mask", "lam_th")},
+        **{f: jnp.asarray(getattr(pb, f), dtype) for f in pb._fields if f not in ("mask", "lam_th", "v_min")},
         mask=jnp.asarray(pb.mask, bool),
         lam_th=None if pb.lam_th is None else jnp.asarray(pb.lam_th, dtype),
+        v_min=None if pb.v_min is None else jnp.asarray(pb.v_min, dtype),
     )
 
 
@@ -347,6 +348,28 @@ def test_first_control_free_of_the_rate_bound_matches_cvxpy():
         assert np.all(np.abs(np.diff(ours, axis=0)) <= da[None] + 1e-3)
     for i in (0, 1):  # from rest: v_0 beyond the bound the default would keep
         assert float(sol.u[i, 0, 0]) - float(pbs[i].u_prev[0]) > 2 * da[0]
+
+
+def test_step_reverse_bound_matches_cvxpy_with_that_box():
+    """``NRMPProblem.v_min`` (the planner's per-step reverse bound) raises the box's lower ``v``
+    bound: on instances whose reference pulls the robot backwards the solution keeps ``v >=
+    v_min`` and matches the cvxpy model whose box starts at ``v_min``; ``v_min`` below the
+    config's bound changes nothing."""
+    rng = np.random.default_rng(78)
+    pbs = [make_instance(rng, CFG, f) for f in ("reverse", "reverse", "mixed")]
+    assert min(float(np.min(cvxpy_solve(CFG, WEIGHTS, pb)[2][:, 0])) for pb in pbs[:2]) < -0.1
+    raised = [pb._replace(v_min=np.float64(0.0)) for pb in pbs]
+    sol = vsolve(CFG, WEIGHTS, stack(raised))
+    box = dataclasses.replace(CFG, u_min=(0.0, CFG.u_min[1]))
+    for i, pb in enumerate(pbs):
+        val, s, u, d = cvxpy_solve(box, WEIGHTS, pb)
+        ours = np.asarray(sol.u[i])
+        assert np.min(ours[:, 0]) >= -1e-3
+        assert abs(float(sol.stats.objective[i]) - val) / max(abs(val), 1.0) <= 1e-3
+        assert np.max(np.abs(ours - u)) <= 1e-2
+    low = vsolve(CFG, WEIGHTS, stack([pb._replace(v_min=np.float64(-5.0)) for pb in pbs]))
+    free = vsolve(CFG, WEIGHTS, stack(pbs))
+    np.testing.assert_allclose(np.asarray(low.u), np.asarray(free.u), atol=1e-6)
 
 
 def test_no_obstacles_pure_tracking(jsolve):

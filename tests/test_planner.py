@@ -4,6 +4,7 @@ Closed loops integrate the exact unicycle (forward Euler, numpy) with the planne
 measure the true clearance with the exact point-to-polygon distance.
 """
 
+import dataclasses
 import math
 import pathlib
 
@@ -150,6 +151,38 @@ def test_reverse_speed_limit(dune):
     assert actions[:, 0].min() >= -CFG.max_reverse_speed - 1e-6
     assert actions[:, 0].min() < -0.5 * CFG.max_reverse_speed  # it does reverse here
     assert clear.min() > 0.0
+
+
+def test_reverse_heading_limit_turns_instead_of_backing_along_the_route(dune):
+    """Facing away from the route with a wall ahead, the default backs along the route (blind:
+    the lidar sees the front); with ``reverse_heading_limit`` it does not reverse while the
+    heading is more than the limit off the route's, turns round and arrives."""
+    route = [[0.0, 0.0, 0.0], [8.0, 0.0, 0.0]]
+    start = [0.0, 0.0, math.pi]
+    wall = np.stack([np.full(30, -1.6), np.linspace(-3, 3, 30)], axis=1)
+    free = pl.Planner(dune=dune)
+    free.set_path(route, pose=start)
+    _, _, back, _ = _closed_loop(free, start, wall, steps=10)
+    assert np.min(back[:, 0]) < -0.5 * CFG.max_reverse_speed
+    limit = math.pi / 3
+    planner = pl.Planner(dataclasses.replace(CFG, reverse_heading_limit=limit), dune=dune)
+    planner.set_path(route, pose=start)
+    pose, headings, actions = np.asarray(start, np.float64), [], []
+    for _ in range(150):
+        out = planner.step(pose, wall)
+        if bool(out.arrived):
+            break
+        headings.append(pose[2])
+        actions.append(np.asarray(out.action, np.float64))
+        pose = _euler(pose, actions[-1])
+        assert _true_clearance(pose, wall) > 0.0
+    assert bool(out.arrived), pose
+    actions = np.array(actions)
+    err = np.abs(np.angle(np.exp(1j * np.array(headings))))
+    assert np.all(actions[err > limit + 1e-6, 0] >= -1e-6)
+    assert np.any(err > limit + 1e-6)  # it did face away at first
+    with pytest.raises(ValueError, match="reverse_heading_limit"):
+        pl.PlannerConfig(reverse_heading_limit=4.0)
 
 
 def test_escape_instead_of_freezing(dune):

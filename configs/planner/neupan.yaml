@@ -6,6 +6,7 @@ step_time: 0.1              # s per control step
 ref_speed: 4.0              # m/s along the route
 max_speed: [8.0, 3.0]       # [v m/s, w rad/s] upper bounds
 max_reverse_speed: 0.3      # m/s; the lidar sees only the front: reversing stays slow (blind)
+reverse_heading_limit: 3.141592653589793  # rad; NRMP reverses only with the heading this close to the route's (pi: always)
 max_accel: [8.0, 3.0]       # [m/s^2, rad/s^2]
 limit_first_accel: true     # the plan's first control rate-limited against the last action too
 dune_max_num: 100           # points kept for DUNE (the nearest valid ones)
