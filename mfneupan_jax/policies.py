@@ -39,7 +39,10 @@ robot in front of movers and deadlocks in static worlds):
   constant control becomes the next warm start. The guard replaces the escape candidates above.
 * Otherwise the post-processed NRMP action. Reversing is limited to ``max_reverse_speed`` (the NRMP
   lower speed bound, default 0.3 m/s), far below the forward limit, because the lidar does not see
-  behind.
+  behind. With ``reverse_heading_limit < pi`` the bound is 0 while the heading is more than that
+  angle off the reference's (outside the final approach): a robot turned away from the route
+  turns back instead of reversing along it blind (the planner's ``_reverse_bound``; the stall
+  break's candidates follow the same bound).
 
 Stall policy (the reference's local minimum: it parks about ``d_max`` in front of an obstacle).
 The cost has true local minima -- wherever every move that gains tracking loses clearance below

@@ -1,6 +1,7 @@
 """Smoke tests over every hydra config group option, and the eval scripts' pure helpers."""
 
 import dataclasses
+import math
 import importlib.util
 import json
 import pathlib
@@ -59,8 +60,11 @@ def test_static_preset_is_mfneupan_with_the_stall_break():
     assert static.planner.cfg.stall_break_time == 2.0
     assert static.perception_cfg.history_len == 30 and default.perception_cfg.history_len == 10
     assert static.perception_cfg.memory_len == 256 and default.perception_cfg.memory_len == 0
+    assert default.planner.cfg.reverse_heading_limit == pytest.approx(math.pi)
+    assert static.planner.cfg.reverse_heading_limit == pytest.approx(math.pi / 3)
     # nothing else differs
-    assert static.planner.cfg == dataclasses.replace(default.planner.cfg, stall_break_time=2.0)
+    assert static.planner.cfg == dataclasses.replace(default.planner.cfg, stall_break_time=2.0,
+                                                     reverse_heading_limit=math.pi / 3)
     assert static.perception_cfg == dataclasses.replace(default.perception_cfg, history_len=30,
                                                         memory_len=256)
 
