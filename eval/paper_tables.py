@@ -38,6 +38,8 @@ if os.environ.get(_BATCH_CHILD) == "1":
 else:
     os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
 
+import functools  # noqa: E402
+import importlib.util  # noqa: E402
 import json  # noqa: E402
 import logging  # noqa: E402
 import multiprocessing  # noqa: E402
@@ -45,8 +47,6 @@ import pathlib  # noqa: E402
 import queue as queue_lib  # noqa: E402
 import shlex  # noqa: E402
 import time  # noqa: E402
-
-import importlib.util  # noqa: E402
 
 import hydra  # noqa: E402
 from hydra.core.hydra_config import HydraConfig  # noqa: E402
@@ -92,8 +92,9 @@ def planner_config(planner: str, overrides: list[str]) -> dict:
     return OmegaConf.to_container(cfg.planner, resolve=True)
 
 
+@functools.cache
 def _run_batch_module():
-    """eval/run_batch.py as a module (the batch engine's ``run``)."""
+    """eval/run_batch.py as a module (the batch engine's ``run``), loaded once per process."""
     spec = importlib.util.spec_from_file_location("mfneupan_run_batch", ROOT / "eval" / "run_batch.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)

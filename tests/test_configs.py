@@ -1,9 +1,9 @@
 """Smoke tests over every hydra config group option, and the eval scripts' pure helpers."""
 
 import dataclasses
-import math
 import importlib.util
 import json
+import math
 import pathlib
 
 import pytest
