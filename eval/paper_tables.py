@@ -92,6 +92,18 @@ def planner_config(planner: str, overrides: list[str]) -> dict:
     return OmegaConf.to_container(cfg.planner, resolve=True)
 
 
+def _project_relative(path: str | None) -> str | None:
+    """``path`` relative to the project root where it lies inside it (cell keys move with the
+    checkout), else as given."""
+    if path is None:
+        return None
+    p = pathlib.Path(path)
+    try:
+        return str(p.resolve().relative_to(ROOT))
+    except ValueError:
+        return str(p)
+
+
 @functools.cache
 def _run_batch_module():
     """eval/run_batch.py as a module (the batch engine's ``run``), loaded once per process."""
@@ -215,12 +227,41 @@ def main(cfg: DictConfig) -> dict:
         else:
             sim.ControllerSpec(ctrl, json.loads(pcfg), raw["robot"]).build()  # config errors surface now
 
-    out_dir = _abs(raw["out_dir"], pathlib.Path(get_original_cwd())) if raw["out_dir"] else pathlib.Path(
+    # cells an earlier report already holds (same world, route, planner config, seeds, settings)
+    run_settings = {**settings, "seeds": seeds, "robot": raw["robot"], "engine": engine,
+                    **({"batch": int(raw["batch"]), "chunk": int(raw["chunk"])} if engine == "mjx" else {})}
+    cwd = pathlib.Path(get_original_cwd())
+    reuse = raw.get("reuse") or []
+    if isinstance(reuse, str):
+        reuse = [reuse]
+    reports = []
+    for r in reuse:
+        path = _abs(str(r), cwd)
+        try:
+            reports.append((str(r), json.loads(path.read_text())))
+        except (OSError, ValueError) as e:
+            raise cli.UserError(f"reuse={r}: cannot read a paper_tables.json there ({e})") from None
+    try:
+        earlier = paper.reusable_cells(reports, _project_relative)
+    except ValueError as e:
+        raise cli.UserError(f"reuse: {e}") from None
+    results: list[dict] = [None] * len(jobs)
+    for i, j in enumerate(jobs):
+        hit = earlier.get(paper.cell_key(_project_relative(j["world"]), _project_relative(j["route"]),
+                                         j["controller"], j["planner"], run_settings))
+        if hit is not None:
+            results[i] = {"episodes": hit["episodes"], "summary": hit["summary"], "wall_s": hit["wall_s"],
+                          "reused_from": hit["source"]}
+    todo = [i for i in range(len(jobs)) if results[i] is None]
+    if reuse:
+        log.warning("reusing %d of %d cells from %s", len(jobs) - len(todo), len(jobs), ", ".join(map(str, reuse)))
+
+    out_dir = _abs(raw["out_dir"], cwd) if raw["out_dir"] else pathlib.Path(
         HydraConfig.get().runtime.output_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     command = _command(HydraConfig.get().overrides.task)
 
-    total = sum(len(j["seeds"]) for j in jobs)
+    total = sum(len(jobs[i]["seeds"]) for i in todo)
     bar = tqdm(total=total, desc="paper tables (compiling...)", unit="ep", disable=not raw["progress_bar"])
     log.info("%d cells x %d seeds; compiling the planners (the first step of each)", len(jobs), len(seeds))
     compiled = False
@@ -239,11 +280,12 @@ def main(cfg: DictConfig) -> dict:
 
     # engine=mjx: one spawned process runs the cells one after another, its episodes batched over
     # one host device per core (set before its jax starts)
-    workers = 1 if engine == "mjx" else min(int(raw["workers"]), max(1, len(jobs)))
-    results: list[dict] = [None] * len(jobs)
-    if workers == 1 and engine == "irsim":
-        for i, job in enumerate(jobs):
-            results[i] = run_cell(job, on_step, lambda ep, i=i: on_outcome(outcome(ep), i))
+    workers = 1 if engine == "mjx" else min(int(raw["workers"]), max(1, len(todo)))
+    if not todo:
+        pass
+    elif workers == 1 and engine == "irsim":
+        for i in todo:
+            results[i] = run_cell(jobs[i], on_step, lambda ep, i=i: on_outcome(outcome(ep), i))
     else:
         ctx = multiprocessing.get_context("spawn")
         events = ctx.Queue()
@@ -263,19 +305,20 @@ def main(cfg: DictConfig) -> dict:
                 else:
                     os.environ[k] = val
         with pool:
-            pending = [pool.apply_async(_worker_cell, (i, job)) for i, job in enumerate(jobs)]
+            pending = {i: pool.apply_async(_worker_cell, (i, jobs[i])) for i in todo}
             while True:
                 try:
                     kind, i, payload = events.get(timeout=0.5)
                 except queue_lib.Empty:
-                    if all(p.ready() for p in pending):
+                    if all(p.ready() for p in pending.values()):
                         break
                     continue
                 if kind == "step":
                     on_step()
                 else:
                     on_outcome(payload, i)
-            results = [p.get() for p in pending]  # re-raises a worker's error
+            for i, p in pending.items():
+                results[i] = p.get()  # re-raises a worker's error
             while True:  # progress messages still in flight
                 try:
                     kind, i, payload = events.get(timeout=0.2)
@@ -292,7 +335,8 @@ def main(cfg: DictConfig) -> dict:
                                               "planner", "seeds", "engine")},
                       "wall_s": rep["wall_s"], "s_per_episode": rep["wall_s"] / max(1, len(job["seeds"])),
                       "step_ms_median": s.get("step_ms_median"), "step_ms_p95": s.get("step_ms_p95"),
-                      "summary": s, "episodes": rep["episodes"]})
+                      "summary": s, "episodes": rep["episodes"],
+                      **({"reused_from": rep["reused_from"]} if rep.get("reused_from") else {})})
 
     def episodes_of(case, variant):
         i = cell_of.get((case, variant))
@@ -324,21 +368,25 @@ def main(cfg: DictConfig) -> dict:
         md += [paper.markdown_table(r, command, notes), ""]
     where = (f"{workers} worker(s)" if engine == "irsim" else
              f"the MJX batch engine ({raw['batch']} slots over the host's devices)")
+    n_reused = sum(1 for c in cells if c.get("reused_from"))
+    reused_note = (f" {n_reused} of the {len(cells)} cells were taken from earlier reports (`reuse=`); "
+                   "their wall times are those runs'." if n_reused else "")
     md += ["### Run time", "", f"`{command}`: {run_time:.0f} s wall in all, {where}, "
-           f"{sim.cpu_name() or 'unknown CPU'}.", "",
+           f"{sim.cpu_name() or 'unknown CPU'}.{reused_note}", "",
            "| case | planner(s) | episodes | steps | wall s | s per episode | planner step ms median "
            "| first step s (compile) |",
            "|---|---|---|---|---|---|---|---|"]
     for c in cells:
         ms = "-" if c["step_ms_median"] is None else f"{c['step_ms_median']:.2f}"
         first = c["episodes"][0].get("step_ms_first") if c["episodes"] else None
-        md.append(f"| {c['case']} | {', '.join(c['variants'])} | {len(c['seeds'])} "
+        source = f" (from {c['reused_from']})" if c.get("reused_from") else ""
+        md.append(f"| {c['case']} | {', '.join(c['variants'])}{source} | {len(c['seeds'])} "
                   f"| {sum(e['steps'] for e in c['episodes'])} | {c['wall_s']:.0f} | {c['s_per_episode']:.1f} "
                   f"| {ms} | {'-' if first is None else f'{first / 1e3:.1f}'} |")
     (out_dir / "paper_tables.md").write_text("\n".join(md) + "\n")
     report = {"command": command, "run_time_s": run_time, "workers": workers, "engine": engine,
-              "settings": {"seeds": seeds, **settings, "confidence": conf, "n_boot": n_boot,
-                           "suite": raw["suite"], "variants": variants, "robot": raw["robot"]},
+              "settings": {**run_settings, "confidence": conf, "n_boot": n_boot,
+                           "suite": raw["suite"], "variants": variants},
               "skipped": skipped, "tables": results_tables, "cells": cells,
               "versions": sim.versions(), "cpu": sim.cpu_name()}
     (out_dir / "paper_tables.json").write_text(json.dumps(report, indent=1))

@@ -158,6 +158,43 @@ def test_check_tables_and_plan_cells():
     assert ("case1", "dwa") not in cell_of
 
 
+def test_cell_key_and_reusable_cells():
+    """A cell is reused only where everything that decides its episodes matches."""
+    run = {"seeds": [0, 1], "max_steps": 50, "arrive_threshold": 0.1, "robot": {"length": 1.6},
+           "engine": "mjx", "batch": 4, "chunk": 8, "confidence": 0.9, "log_level": "ERROR"}
+    key = paper.cell_key("configs/worlds/w.yaml", None, "mfneupan", {"a": 1, "b": [1, 2]}, run)
+    # dict order, and settings that do not change episodes (confidence, log level), do not count
+    assert key == paper.cell_key("configs/worlds/w.yaml", None, "mfneupan", {"b": [1, 2], "a": 1},
+                                 {**run, "confidence": 0.5, "log_level": "INFO"})
+    for changed in [dict(world="other.yaml"), dict(route="r.yaml"), dict(controller="neupan_ref"),
+                    dict(planner={"a": 2, "b": [1, 2]}), dict(run={**run, "seeds": [0, 2]}),
+                    dict(run={**run, "batch": 16}), dict(run={**run, "chunk": 4}),
+                    dict(run={**run, "max_steps": 60}), dict(run={**run, "robot": {"length": 2.0}}),
+                    dict(run={**run, "engine": "irsim"}), dict(run={k: v for k, v in run.items() if k != "batch"})]:
+        args = {"world": "configs/worlds/w.yaml", "route": None, "controller": "mfneupan",
+                "planner": {"a": 1, "b": [1, 2]}, "run": run, **changed}
+        assert paper.cell_key(**args) != key, changed
+    # IR-SIM runs have no batch: its absence does not count there
+    irsim = {**run, "engine": "irsim"}
+    assert paper.cell_key("w", None, "c", {}, irsim) == paper.cell_key(
+        "w", None, "c", {}, {k: v for k, v in irsim.items() if k not in ("batch", "chunk")})
+
+    eps = [{"seed": 0, "result": "success"}, {"seed": 1, "result": "timeout"}]
+    report = {"engine": "mjx", "settings": {k: v for k, v in run.items() if k != "seeds"} | {"seeds": [0, 1]},
+              "cells": [{"world": "/root/x/configs/worlds/w.yaml", "route": None, "controller": "mfneupan",
+                         "planner": {"a": 1, "b": [1, 2]}, "seeds": [0, 1], "engine": "mjx",
+                         "episodes": eps, "summary": {"n": 2}, "wall_s": 3.0}]}
+    rel = lambda p: None if p is None else p.split("/x/", 1)[-1]  # noqa: E731
+    found = paper.reusable_cells([("old.json", report)], rel)
+    assert list(found) == [key]
+    assert found[key] == {"source": "old.json", "episodes": eps, "summary": {"n": 2}, "wall_s": 3.0}
+    # a cell reused once keeps naming the run that made it
+    report["cells"][0]["reused_from"] = "first.json"
+    assert paper.reusable_cells([("second.json", report)], rel)[key]["source"] == "first.json"
+    with pytest.raises(ValueError, match="not a paper_tables.json report"):
+        paper.reusable_cells([("runs.json", {"episodes": []})])
+
+
 def _synthetic():
     spec = {"name": "I", "title": "single vs multi", "cases": ["case1"],
             "columns": [{"variant": "a", "paper": "NeuPAN"}, {"variant": "b", "paper": "MfNeuPAN"},
@@ -232,7 +269,8 @@ def test_unavailable_reads_the_controller_a_preset_names():
     assert mod.unavailable("mfneupan", {"controller": "nope"}) == "no controller registered as 'nope'"
 
 
-@pytest.mark.parametrize("args, key", [(["workers=-2"], "workers=-2"), (["engine=gazebo"], "engine=")])
+@pytest.mark.parametrize("args, key", [(["workers=-2"], "workers=-2"), (["engine=gazebo"], "engine="),
+                                       (["reuse=no_such_report.json"], "reuse=no_such_report.json")])
 def test_bad_values_fail_with_one_line(tmp_path, args, key):
     """The entry point's error line (the checks themselves, unknown cases included:
     test_check_tables_and_plan_cells)."""
@@ -261,6 +299,25 @@ def test_paper_tables_end_to_end(tmp_path):
     assert "### Table III" in md and report["command"] in md and "RDA Planner" in md
     assert report["command"].startswith("python eval/paper_tables.py episodes=1 max_steps=5")
     assert (out / "paper_tables.png").stat().st_size > 1000
+
+    # reuse= takes both cells from that report (nothing compiles or runs), and the tables agree
+    again = tmp_path / "again"
+    res = _run("episodes=1", "max_steps=5", "~tables.I", "~tables.II", "tables.III.cases=[case1]",
+               "tables.III.columns=[{variant:dwa,paper:DWA},{variant:neupan_ref,paper:NeuPAN}]",
+               f"reuse={out / 'paper_tables.json'}", f"out_dir={again}", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    second = json.loads((again / "paper_tables.json").read_text())
+    assert [c["reused_from"] for c in second["cells"]] == [str(out / "paper_tables.json")] * 2
+    assert [c["episodes"] for c in second["cells"]] == [c["episodes"] for c in report["cells"]]
+    assert second["tables"] == report["tables"]
+    assert "taken from earlier reports" in (again / "paper_tables.md").read_text()
+    # a different seed range is a different cell: not reused
+    res = _run("episodes=1", "seed_start=1", "max_steps=5", "~tables.I", "~tables.II", "tables.III.cases=[case1]",
+               "tables.III.columns=[{variant:dwa,paper:DWA}]",
+               f"reuse={out / 'paper_tables.json'}", f"out_dir={tmp_path / 'other'}", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    (cell,) = json.loads((tmp_path / "other" / "paper_tables.json").read_text())["cells"]
+    assert "reused_from" not in cell and cell["seeds"] == [1]
 
 
 @pytest.mark.slow  # compiles DWA's batched episode

@@ -40,6 +40,9 @@ __all__ = [
     "paper_value",
     "check_tables",
     "plan_cells",
+    "RUN_KEYS",
+    "cell_key",
+    "reusable_cells",
     "bootstrap_mean_interval",
     "cell_stats",
     "table_result",
@@ -157,6 +160,56 @@ def plan_cells(tables: Sequence[Mapping[str, Any]],
                 cells[index[key]]["variants"].append(v)
                 cell_of[(case, v)] = index[key]
     return cells, cell_of
+
+
+# What decides a cell's episodes besides its (world, route, controller, planner config): the run's
+# settings a report records under ``settings`` (engine=mjx: its batch and chunk too, kept strict).
+RUN_KEYS = ("seeds", "max_steps", "arrive_threshold", "robot", "engine", "batch", "chunk")
+
+
+def cell_key(world: str, route: str | None, controller: str, planner: Mapping[str, Any],
+             run: Mapping[str, Any]) -> str:
+    """A canonical key for one cell's episodes: equal keys, the same episodes (same code).
+
+    Args:
+      world, route: the world and route files as the caller names them (relative to the project
+        root where they lie inside it, so that a report moves with the checkout).
+      controller, planner: the controller name and its composed planner config.
+      run: the run's settings; only :data:`RUN_KEYS` count (``batch`` and ``chunk`` only for
+        ``engine="mjx"``; a missing key is ``None``, so it never matches a present one).
+    """
+    mjx = run.get("engine", "irsim") == "mjx"
+    picked = {k: run.get(k) for k in RUN_KEYS if mjx or k not in ("batch", "chunk")}
+    picked["engine"] = run.get("engine", "irsim")
+    return json.dumps({"world": world, "route": route, "controller": controller, "planner": planner,
+                       "run": picked}, sort_keys=True, default=str)
+
+
+def reusable_cells(reports: Sequence[tuple[str, Mapping[str, Any]]],
+                   rel: Callable[[str | None], str | None] = lambda p: p) -> dict[str, dict[str, Any]]:
+    """The cells of earlier ``paper_tables.json`` reports by :func:`cell_key` (a later report's
+    cell wins a tie), each ``{"source", "episodes", "summary", "wall_s"}``.
+
+    Args:
+      reports: ``(name, report)`` pairs: ``name`` is where the report came from (kept as the
+        cell's ``source``), ``report`` the parsed JSON (``settings`` and ``cells``).
+      rel: maps a cell's recorded world/route path to the form :func:`cell_key` is given.
+
+    Raises:
+      ValueError: a report without ``settings`` or ``cells`` (not a paper_tables report).
+    """
+    out: dict[str, dict[str, Any]] = {}
+    for name, report in reports:
+        if not isinstance(report, Mapping) or "settings" not in report or "cells" not in report:
+            raise ValueError(f"{name}: not a paper_tables.json report (no settings or cells)")
+        settings = dict(report["settings"])
+        for cell in report["cells"]:
+            run = {**settings, "seeds": cell.get("seeds", settings.get("seeds")),
+                   "engine": cell.get("engine", report.get("engine", "irsim"))}
+            key = cell_key(rel(cell["world"]), rel(cell.get("route")), cell["controller"], cell["planner"], run)
+            out[key] = {"source": cell.get("reused_from") or name, "episodes": cell["episodes"],
+                        "summary": cell["summary"], "wall_s": cell["wall_s"]}
+    return out
 
 
 def bootstrap_mean_interval(values: Sequence[float], confidence: float = 0.95, n_boot: int = 2000,
