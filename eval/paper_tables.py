@@ -271,8 +271,9 @@ def main(cfg: DictConfig) -> dict:
         if not compiled:  # the first step compiled: the rate from now on excludes it
             compiled = True
             bar.set_description("paper tables")
-            bar.reset()
-            bar.update(0)
+            if engine == "irsim":  # (engine=mjx: the first chunk's episodes arrive at once, after it)
+                bar.reset()
+                bar.update(0)
 
     def on_outcome(result: str, index: int):
         bar.update(1)
