@@ -51,22 +51,24 @@ def test_reference_preset_follows_the_reference_rules():
     assert ref_cfg.nrmp_config.u_min[0] == -ref_cfg.max_speed[0]
 
 
-def test_static_preset_is_mfneupan_with_the_stall_break():
+def test_default_and_static_presets_share_the_stall_break_and_the_reversing_rule():
     base = _compose("run_irsim", ["planner=mfneupan"])
     cfg = _compose("run_irsim", ["planner=mfneupan_static"])
     static = sim.make_controller("mfneupan_static", cfg["planner"], cfg["robot"]).mf
     default = sim.make_controller("mfneupan", base["planner"], base["robot"]).mf
-    assert default.planner.cfg.stall_break_time == 0.0
-    assert static.planner.cfg.stall_break_time == 2.0
+    assert default.planner.cfg.stall_break_time == 2.0
+    assert default.planner.cfg.reverse_heading_limit == pytest.approx(math.pi / 3)
     assert static.perception_cfg.history_len == 30 and default.perception_cfg.history_len == 10
     assert static.perception_cfg.memory_len == 256 and default.perception_cfg.memory_len == 0
-    assert default.planner.cfg.reverse_heading_limit == pytest.approx(math.pi)
-    assert static.planner.cfg.reverse_heading_limit == pytest.approx(math.pi / 3)
     # nothing else differs
-    assert static.planner.cfg == dataclasses.replace(default.planner.cfg, stall_break_time=2.0,
-                                                     reverse_heading_limit=math.pi / 3)
+    assert static.planner.cfg == default.planner.cfg
     assert static.perception_cfg == dataclasses.replace(default.perception_cfg, history_len=30,
                                                         memory_len=256)
+    # the single-frame presets keep reversing and no break (the reference has neither)
+    for name in ("neupan", "neupan_ref"):
+        c = _compose("run_irsim", [f"planner={name}"])
+        pc = sim.make_controller(name, c["planner"], c["robot"]).planner.cfg
+        assert pc.stall_break_time == 0.0 and pc.reverse_heading_limit == pytest.approx(math.pi)
 
 
 @pytest.mark.parametrize("planner", PLANNERS)

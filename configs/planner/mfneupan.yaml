@@ -15,6 +15,13 @@ stall_d_max: 0.6          # m; a stall relaxes d_max only down to this (neupan: 
 guard_horizon: 10         # look-ahead steps (0 = off)
 guard_speeds: [-1.0, -0.6, 0.0, 0.5, 1.0, 2.0]  # m/s of the escape candidates
 guard_turns: 7            # turn rates of the escape candidates, evenly spaced in [-w_clip, w_clip]
+# Static obstacles the robot no longer sees (the lidar covers the front half-plane, the history
+# 1 s): no reversing while the heading is more than 60 degrees off the route's (outside the final
+# approach; the robot turns instead of backing along the route), and after 2 s stalled with no
+# fast point within 5 m a stall break (the guard's safest moving candidate for 1 s).
+# Measurements: docs/static_worlds.md#one-default-for-static-and-dynamic-worlds.
+reverse_heading_limit: 1.0471975511965976  # rad (60 deg); pi: reverse whenever NRMP wants
+stall_break_time: 2.0     # s at the stall counter's cap before a break (0: off)
 multiframe:               # mfneupan_jax.multiframe.MultiFrameConfig
   mode: union             # union (the paper's: every virtual point constrains every step) | time_indexed
   use_history: true       # past frames' points enter the multi-frame set
