@@ -262,7 +262,9 @@ def main(cfg: DictConfig) -> dict:
     command = _command(HydraConfig.get().overrides.task)
 
     total = sum(len(jobs[i]["seeds"]) for i in todo)
-    bar = tqdm(total=total, desc="paper tables (compiling...)", unit="ep", disable=not raw["progress_bar"])
+    # engine=mjx: a chunk's episodes arrive together, so the rate is the average since the start
+    bar = tqdm(total=total, desc="paper tables (compiling...)", unit="ep", disable=not raw["progress_bar"],
+               smoothing=0 if engine == "mjx" else 0.3)
     log.info("%d cells x %d seeds; compiling the planners (the first step of each)", len(jobs), len(seeds))
     compiled = False
 
