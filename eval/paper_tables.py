@@ -250,8 +250,7 @@ def main(cfg: DictConfig) -> dict:
         hit = earlier.get(paper.cell_key(_project_relative(j["world"]), _project_relative(j["route"]),
                                          j["controller"], j["planner"], run_settings))
         if hit is not None:
-            results[i] = {"episodes": hit["episodes"], "summary": hit["summary"], "wall_s": hit["wall_s"],
-                          "reused_from": hit["source"]}
+            results[i] = {**hit, "reused_from": hit["source"]}
     todo = [i for i in range(len(jobs)) if results[i] is None]
     if reuse:
         log.warning("reusing %d of %d cells from %s", len(jobs) - len(todo), len(jobs), ", ".join(map(str, reuse)))
@@ -284,12 +283,10 @@ def main(cfg: DictConfig) -> dict:
     # engine=mjx: one spawned process runs the cells one after another, its episodes batched over
     # one host device per core (set before its jax starts)
     workers = 1 if engine == "mjx" else min(int(raw["workers"]), max(1, len(todo)))
-    if not todo:
-        pass
-    elif workers == 1 and engine == "irsim":
+    if todo and workers == 1 and engine == "irsim":
         for i in todo:
             results[i] = run_cell(jobs[i], on_step, lambda ep, i=i: on_outcome(outcome(ep), i))
-    else:
+    elif todo:
         ctx = multiprocessing.get_context("spawn")
         events = ctx.Queue()
         saved = {k: os.environ.get(k) for k in ("XLA_FLAGS", _BATCH_CHILD)}
