@@ -43,12 +43,14 @@ class PanResult(NamedTuple):
 
 
 def solve(cfg: "PlannerConfig", weights, dune: DuneParams, pose, u_prev, ref, world, step_valid,
-          pw, s_bar, u_bar, warm, v_min=None) -> PanResult:
+          pw, s_bar, u_bar, warm, v_min=None, heading_gain=None) -> PanResult:
     """Runs PAN from the nominal ``(s_bar, u_bar)`` and warm start (see the module docstring).
 
     ``weights``: the NRMP weights of this step (``d_max``, ``q_s`` possibly relaxed);
     ``ref``: the reference (``s_ref``, ``v_ref``); ``u_prev``: the last executed action;
-    ``v_min``: this step's lower bound of ``v`` (``None``: the config's).
+    ``v_min``: this step's lower bound of ``v`` (``None``: the config's);
+    ``heading_gain``: a ``()`` factor on the heading sensitivity ``lam_th`` (``None``: 1), how
+    ``heading_sensitivity_stalled`` turns it on only while the robot is stalled.
     """
     T, dt = cfg.receding, cfg.step_time
     ncfg = cfg.nrmp_config
@@ -105,8 +107,10 @@ def solve(cfg: "PlannerConfig", weights, dune: DuneParams, pose, u_prev, ref, wo
         lam = jnp.where(sel_mask[..., None], lam, 0.0)
         mu_h = jnp.where(sel_mask, mu_h, 0.0)
         extra = {}
-        if cfg.heading_sensitivity and "lam_th" in nrmp_lib.NRMPProblem._fields:
-            extra["lam_th"] = jnp.where(sel_mask, g, 0.0)
+        if ((cfg.heading_sensitivity or cfg.heading_sensitivity_stalled)
+                and "lam_th" in nrmp_lib.NRMPProblem._fields):
+            g = jnp.where(sel_mask, g, 0.0)
+            extra["lam_th"] = g if heading_gain is None else g * jnp.asarray(heading_gain, dtype)
         if v_min is not None:
             extra["v_min"] = jnp.asarray(v_min, dtype)
         return nrmp_lib.NRMPProblem(

@@ -373,6 +373,14 @@ def _moved_points(cfg: PlannerConfig, inp: _Inputs, dtype):
     return world, step_valid
 
 
+def _heading_gain(cfg: PlannerConfig, stall, dtype):
+    """The factor on NRMP's heading sensitivity this step: ``None`` (always on, or off) unless
+    ``heading_sensitivity_stalled`` asks for it only while stalled (``stall_time`` or longer)."""
+    if cfg.heading_sensitivity or not cfg.heading_sensitivity_stalled:
+        return None
+    return stall.long.astype(dtype)
+
+
 def _relaxed_weights(cfg: PlannerConfig, weights: PlannerWeights, relax) -> PlannerWeights:
     """The stall policy's margin relaxation of ``d_max`` and ``q_s``."""
     d_max_full = weights.d_max
@@ -457,7 +465,8 @@ def step(
     v_lo = _reverse_bound(cfg, pose, ref)
     pan = pan_lib.solve(cfg, weights, dune, pose, state.last_action, ref, world, step_valid,
                         inp.pw, s_bar, u_bar, warm,
-                        v_min=None if cfg.reverse_heading_limit >= np.pi else v_lo)
+                        v_min=None if cfg.reverse_heading_limit >= np.pi else v_lo,
+                        heading_gain=_heading_gain(cfg, stall, dtype))
     act, brk, is_arrived = _output_policy(cfg, dune, state, pose, inp, ref, stall, pan, world,
                                           step_valid, seen_poses, seen_valid, v_lo)
 

@@ -98,6 +98,10 @@ class PlannerConfig:
       heading_sensitivity: also pass NRMP ``lam_th = d(estimate)/d(th)`` (when its problem has
         that field), so the obstacle rows see that turning moves the robot's edges; without it an
         obstacle within the span of the flat front is a local minimum (see module docstring).
+      heading_sensitivity_stalled: with ``heading_sensitivity`` off, pass ``lam_th`` only on steps
+        the stall policy counts as stalled (``stall_time`` or longer below ``stall_speed``): the
+        rows' heading term frees a robot parked in front of a flat obstacle, but while moving it
+        makes the paths longer (``docs/paper_tables.md``, "Where the path length comes from").
       stall_policy: ``False`` turns the stall policy (restarts, margin relaxation, detour,
         line-of-sight headings) off: the reference has none.
       stop_policy: without the guard, what happens in danger: ``"escape"`` (default, the escape
@@ -142,6 +146,7 @@ class PlannerConfig:
     nrmp_polish_steps: int = getattr(_NRMP_DEFAULT, "polish_steps", 0)
     nrmp_early_exit: bool = _NRMP_DEFAULT.early_exit
     heading_sensitivity: bool = True
+    heading_sensitivity_stalled: bool = False
     ref_speed_margin: float | None = 1.0
     stall_speed: float = 0.2
     stall_time: float = 1.0
@@ -195,6 +200,8 @@ class PlannerConfig:
             raise ValueError(f"ref_speed_margin must be >= 0 or None, got {self.ref_speed_margin}")
         if self.stall_speed < 0 or self.stall_time < 0 or self.stall_relax_time <= 0:
             raise ValueError("stall_speed, stall_time must be >= 0 and stall_relax_time > 0")
+        if self.heading_sensitivity_stalled and not self.stall_policy:
+            raise ValueError("heading_sensitivity_stalled needs the stall policy (stall_policy: true)")
         if self.stop_policy not in ("escape", "stop"):
             raise ValueError(f"stop_policy must be 'escape' or 'stop', got {self.stop_policy!r}")
         if self.detour_max_offset < 0 or self.detour_step <= 0 or self.detour_clearance < 0:

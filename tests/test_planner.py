@@ -629,3 +629,30 @@ def test_planner_remembers_sensor_poses(dune):
     np.testing.assert_allclose(np.asarray(st.seen_poses[:2]),
                                [[0.2, 0.5, math.pi / 2 + 0.1], [0.5, 0.0, 0.1]], atol=1e-5)
     # (the unseen-margin config errors: test_policies' ring test)
+
+
+def test_heading_sensitivity_only_while_stalled(dune):
+    """``heading_sensitivity_stalled``: NRMP's plan is the position-only rows' plan while the
+    robot moves and the heading-sensitive rows' plan once the stall counter says stalled."""
+    wall = _segment([1.6, -0.2], [2.6, 2.0])  # ahead and to the left, oblique to the heading
+    pose = np.array([0.0, 0.0, 0.0], np.float32)
+
+    def plan(cfg, stall):
+        p = pl.Planner(dune=dune, cfg=cfg)
+        p.set_path([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]], pose=pose)
+        p.state = p.state._replace(stall=jnp.asarray(stall, jnp.int32))
+        out = p.step(pose, wall)
+        return np.asarray(out.opt_controls), bool(out.stats.stall >= 10)
+
+    gated = dataclasses.replace(CFG, heading_sensitivity=False, heading_sensitivity_stalled=True)
+    off = dataclasses.replace(CFG, heading_sensitivity=False)
+    cap = 30  # (stall_time + stall_relax_time) / dt
+    for stall, on_cfg in ((0, off), (cap, CFG)):
+        got, long_stall = plan(gated, stall)
+        want, _ = plan(on_cfg, stall)
+        assert long_stall == (stall == cap)
+        np.testing.assert_allclose(got, want, atol=1e-5)
+    # the heading rows matter in this scene, so the two cases test different plans
+    assert np.abs(plan(CFG, cap)[0] - plan(off, cap)[0]).max() > 1e-2
+    with pytest.raises(ValueError, match="stall policy"):
+        dataclasses.replace(off, heading_sensitivity_stalled=True, stall_policy=False)

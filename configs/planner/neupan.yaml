@@ -29,6 +29,7 @@ v_filter: 0.0               # low-pass coefficient on v in [0, 1); 0 = off
 w_clip: 3.0                 # rad/s clip of the output turn rate
 # NRMP solver options (nrmp_iterations, nrmp_stages, nrmp_rho, ...) default to NRMPConfig's.
 heading_sensitivity: true   # NRMP sees d(clearance)/d(heading), so a flat front can turn away
+heading_sensitivity_stalled: false  # with heading_sensitivity false: the heading term only while stalled
 ref_speed_margin: 1.0       # v <= ref_speed + margin (planned and executed); null: max_speed only
 # Stall policy: progress rate below stall_speed for stall_time -> restart PAN from rest (every
 # stall_time while stalled) and relax d_max towards stall_d_max (q_s up by stall_q_gain) over
