@@ -51,13 +51,16 @@ def test_reference_preset_follows_the_reference_rules():
     assert ref_cfg.nrmp_config.u_min[0] == -ref_cfg.max_speed[0]
 
 
-def test_default_and_static_presets_share_the_stall_break_and_the_reversing_rule():
+def test_default_and_static_presets_share_the_stall_break_the_reversing_rule_and_nrmp_rows():
     base = _compose("run_irsim", ["planner=mfneupan"])
     cfg = _compose("run_irsim", ["planner=mfneupan_static"])
     static = sim.make_controller("mfneupan_static", cfg["planner"], cfg["robot"]).mf
     default = sim.make_controller("mfneupan", base["planner"], base["robot"]).mf
     assert default.planner.cfg.stall_break_time == 2.0
     assert default.planner.cfg.reverse_heading_limit == pytest.approx(math.pi / 3)
+    # position-only rows while moving, the heading term once stalled; no first-control rate row
+    assert not default.planner.cfg.heading_sensitivity and default.planner.cfg.heading_sensitivity_stalled
+    assert not default.planner.cfg.limit_first_accel and not default.planner.cfg.nrmp_config.first_rate
     assert static.perception_cfg.history_len == 30 and default.perception_cfg.history_len == 10
     assert static.perception_cfg.memory_len == 256 and default.perception_cfg.memory_len == 0
     # nothing else differs

@@ -22,6 +22,13 @@ guard_turns: 7            # turn rates of the escape candidates, evenly spaced i
 # Measurements: docs/static_worlds.md#one-default-for-static-and-dynamic-worlds.
 reverse_heading_limit: 1.0471975511965976  # rad (60 deg); pi: reverse whenever NRMP wants
 stall_break_time: 2.0     # s at the stall counter's cap before a break (0: off)
+# NRMP as the reference has it while moving: position-only obstacle rows (the heading term only
+# once stalled, where it turns the robot out of a flat front) and no rate bound between the last
+# action and the plan's first control. Both made the paths 7-13 % longer and cost successes among
+# movers: docs/paper_tables.md#where-the-path-length-comes-from.
+heading_sensitivity: false
+heading_sensitivity_stalled: true
+limit_first_accel: false
 multiframe:               # mfneupan_jax.multiframe.MultiFrameConfig
   mode: union             # union (the paper's: every virtual point constrains every step) | time_indexed
   use_history: true       # past frames' points enter the multi-frame set
