@@ -652,7 +652,8 @@ def test_heading_sensitivity_only_while_stalled(dune):
         want, _ = plan(on_cfg, stall)
         assert long_stall == (stall == cap)
         np.testing.assert_allclose(got, want, atol=1e-5)
-    # the heading rows matter in this scene, so the two cases test different plans
-    assert np.abs(plan(CFG, cap)[0] - plan(off, cap)[0]).max() > 1e-2
+    # the heading rows matter in this scene (stalled: want is the always-on plan), so the two
+    # cases test different plans
+    assert np.abs(want - plan(off, cap)[0]).max() > 1e-2
     with pytest.raises(ValueError, match="stall policy"):
         dataclasses.replace(off, heading_sensitivity_stalled=True, stall_policy=False)
