@@ -417,9 +417,11 @@ def _output_policy(cfg: PlannerConfig, dune: DuneParams, state: PlannerState, po
     if cfg.guard_horizon > 0:
         brk = policies.stall_break(cfg, state, stall.stall, stall.cap, pose, inp.pts, inp.vel,
                                    inp.d_valid, is_arrived)
+        calm = (policies.is_calm(cfg, pose, inp.pts, inp.vel, inp.d_valid)
+                if cfg.guard_calm_reverse or cfg.guard_calm_reverse_speed is not None else None)
         act = policies.guard(cfg, dune, pose, action, pan.sol.u, pan.s_opt, pan.min_distance,
                              world, step_valid, ref.s_ref, seen_poses, seen_valid, brk.breaking,
-                             is_arrived, v_lo)
+                             is_arrived, v_lo, calm)
     else:
         brk = policies.StallBreak(state.stuck, state.break_left, jnp.zeros((), bool))
         act = policies.escape(cfg, dune, pose, action, pan.sol.u, pan.s_opt, pan.min_distance,

@@ -90,6 +90,12 @@ class PlannerConfig:
         these three from its perception config.)
       guard_unseen_trigger: also trigger the guard when the executed plan reverses (``v < 0`` at
         some step) into space with a negative unseen margin.
+      guard_calm_reverse: with no valid point faster than ``stall_break_static_speed`` within
+        ``stall_break_radius`` (a *calm* scene), the guard's candidates follow the reverse-heading
+        rule: none reverses while the heading is more than ``reverse_heading_limit`` off the
+        route's (outside the final approach). Backing away from a mover stays allowed.
+      guard_calm_reverse_speed: in a calm scene the guard's candidates reverse no faster than
+        this (m/s); ``None``: no cap (their grid's speeds).
       stall_break_time: seconds at the stall counter's cap before a stall break (0 disables it;
         needs the guard); see "Stall policy" in :mod:`mfneupan_jax.policies`.
       stall_break_steps: steps a stall break lasts.
@@ -168,6 +174,8 @@ class PlannerConfig:
     guard_unseen_fov_range: float = 10.0
     guard_unseen_sensor: tuple[float, float, float] = (0.0, 0.0, 0.0)
     guard_unseen_trigger: bool = False
+    guard_calm_reverse: bool = False
+    guard_calm_reverse_speed: float | None = None
     stall_break_time: float = 0.0
     stall_break_steps: int = 10
     stall_break_radius: float = 5.0
@@ -226,6 +234,9 @@ class PlannerConfig:
             raise ValueError("guard_unseen_speed > 0 acts through the guard: set guard_horizon > 0")
         if self.guard_unseen_fov_half_angle <= 0 or self.guard_unseen_fov_range <= 0:
             raise ValueError("guard_unseen_fov_half_angle and guard_unseen_fov_range must be > 0")
+        if self.guard_calm_reverse_speed is not None and self.guard_calm_reverse_speed < 0:
+            raise ValueError(f"guard_calm_reverse_speed must be >= 0 or None, got "
+                             f"{self.guard_calm_reverse_speed}")
         if self.stall_break_time < 0 or self.stall_break_steps < 1 or self.stall_break_radius < 0:
             raise ValueError("stall_break_time, stall_break_radius must be >= 0 and "
                              "stall_break_steps >= 1")

@@ -35,7 +35,14 @@ robot in front of movers and deadlocks in static worlds):
   covered, eroded by ``v_u`` per second of age: a mover the sensor never saw may be there.
   Optionally (``guard_unseen_trigger``) a plan that reverses into such space triggers the guard.
   Guard speeds may reverse faster than
-  ``max_reverse_speed`` (only here, checked against the remembered points behind). The chosen
+  ``max_reverse_speed`` (only here, checked against the remembered points behind). With
+  ``guard_calm_reverse``, in a calm scene (no valid point faster than
+  ``stall_break_static_speed`` within ``stall_break_radius``: :func:`is_calm`) the candidates
+  follow the reverse-heading rule as NRMP does: none reverses while the robot is turned more
+  than ``reverse_heading_limit`` off the route, where what lies behind was not on the ground just
+  crossed and has left the 1 s history (a robot turned 100 degrees off the route backed into a
+  static obstacle at 1 m/s); ``guard_calm_reverse_speed`` caps their reverse speed in a calm
+  scene instead (or as well). With a mover near, backing away fast stays allowed. The chosen
   constant control becomes the next warm start. The guard replaces the escape candidates above.
 * Otherwise the post-processed NRMP action. Reversing is limited to ``max_reverse_speed`` (the NRMP
   lower speed bound, default 0.3 m/s), far below the forward limit, because the lidar does not see
@@ -73,8 +80,9 @@ on stalled steps and down otherwise, capped at ``(stall_time + stall_relax_time)
   the new pose, and another break follows if the robot stays stuck. A fast point near (a mover:
   waiting may help there, and backing away blind is how movers hit the robot) ends a break or
   prevents one. Without a safe candidate that moves, the guard's usual choice stands. The break needs a memory of what is
-  behind longer than the stall: ``planner=mfneupan_static`` keeps a 3 s history and the
-  static-point memory (:mod:`mfneupan_jax.perception`, step 11; ``docs/static_worlds.md``).
+  behind longer than the stall: ``planner=mfneupan`` keeps the static-point memory
+  (:mod:`mfneupan_jax.perception`, step 11), ``planner=mfneupan_static`` a 3 s history as well
+  (``docs/static_worlds.md``).
 
 Detour (the route itself passes through an obstacle, e.g. the corridor's baffles). Lateral offsets
 ``j detour_step``, ``|j detour_step| <= detour_max_offset``, of the whole reference (along the
@@ -110,7 +118,8 @@ if TYPE_CHECKING:
 __all__ = [
     "min_clearance", "guard_controls", "lookahead_clearance", "guard_choice", "polygon_samples",
     "unseen_margin", "shift_reference", "detour_offset", "Stall", "stall_update", "los_turn",
-    "remember_sensor_pose", "StallBreak", "stall_break", "Action", "guard", "escape", "stop_rule",
+    "remember_sensor_pose", "is_calm", "StallBreak", "stall_break", "Action", "guard", "escape",
+    "stop_rule",
 ]
 
 
@@ -320,6 +329,15 @@ def remember_sensor_pose(cfg: "PlannerConfig", pose, seen_poses, seen_valid):
     return seen_poses, seen_valid
 
 
+def is_calm(cfg: "PlannerConfig", pose, pts, vel, valid):
+    """True when no valid point faster than ``stall_break_static_speed`` lies within
+    ``stall_break_radius`` of the robot: nothing near moves, so waiting changes nothing and
+    backing away is blind (the stall break, ``guard_calm_reverse``)."""
+    near = jnp.sum((pts - pose[None, :2]) ** 2, axis=-1) <= cfg.stall_break_radius ** 2
+    fast = jnp.sum(vel ** 2, axis=-1) > cfg.stall_break_static_speed ** 2
+    return ~jnp.any(valid & near & fast)
+
+
 class StallBreak(NamedTuple):
     stuck: jax.Array  # int32, steps at the stall cap without a break
     break_left: jax.Array  # int32, steps of the running break left
@@ -334,9 +352,7 @@ def stall_break(cfg: "PlannerConfig", state, stall, cap: int, pose, pts, vel, va
     if cfg.stall_break_time <= 0:
         return StallBreak(state.stuck, state.break_left, jnp.zeros((), bool))
     dt = cfg.step_time
-    near = jnp.sum((pts - pose[None, :2]) ** 2, axis=-1) <= cfg.stall_break_radius ** 2
-    fast = jnp.sum(vel ** 2, axis=-1) > cfg.stall_break_static_speed ** 2
-    calm = ~jnp.any(valid & near & fast)
+    calm = is_calm(cfg, pose, pts, vel, valid)
     stuck = jnp.where((stall >= cap) & (state.break_left == 0), state.stuck + 1, 0)
     start = (stuck >= max(1, round(cfg.stall_break_time / dt))) & calm & ~is_arrived
     breaking = ((state.break_left > 0) | start) & calm & ~is_arrived
@@ -359,11 +375,13 @@ class Action(NamedTuple):
 
 def guard(cfg: "PlannerConfig", dune: DuneParams, pose, action, u_opt, s_opt, min_distance,
           world, step_valid, s_ref, seen_poses, seen_valid, breaking, is_arrived,
-          v_lo=None) -> Action:
+          v_lo=None, calm=None) -> Action:
     """The guard ("Stop / escape policy"): the executed plan checked over the next
     ``guard_horizon`` steps against the points moved by ``t dt v``; a plan that comes closer than
     ``guard_threshold`` is replaced by the best of a grid of constant controls. ``v_lo``: the
-    step's reverse bound for the stall break's candidates (default ``-max_reverse_speed``)."""
+    step's reverse bound for the stall break's candidates (default ``-max_reverse_speed``); with
+    ``guard_calm_reverse``, while ``calm`` (:func:`is_calm`) and ``v_lo = 0`` no candidate
+    reverses; with ``guard_calm_reverse_speed``, while ``calm`` none reverses faster."""
     T, dt = cfg.receding, cfg.step_time
     dtype = action.dtype
     thr = cfg.collision_threshold
@@ -394,10 +412,22 @@ def guard(cfg: "PlannerConfig", dune: DuneParams, pose, action, u_opt, s_opt, mi
         gap = jnp.linalg.norm(traj[:, Kg, :2] - s_ref[Kg, :2][None], axis=-1)
         margin = (unseen_margin(cfg, dune, traj, seen_poses, seen_valid) if unseen
                   else None)
+        lo = -cfg.max_reverse_speed if v_lo is None else v_lo
+        if cfg.guard_calm_reverse or cfg.guard_calm_reverse_speed is not None:
+            # (calm: the reverse-heading rule -- none reverses while v_lo = 0 -- and/or a cap on
+            # the reverse speed; the plan itself, index 0, obeys the step's bound already)
+            if calm is None:
+                raise ValueError("guard_calm_reverse / guard_calm_reverse_speed need calm")
+            ok = jnp.ones(cands.shape[:1], bool)
+            if cfg.guard_calm_reverse:
+                ok = ok & ((cands[:, 0] >= 0.0) | (lo < 0.0))
+            if cfg.guard_calm_reverse_speed is not None:
+                ok = ok & (cands[:, 0] >= -cfg.guard_calm_reverse_speed)
+            allowed = jnp.concatenate([jnp.ones((1,), bool), ok | ~calm])
+            clear = jnp.where(allowed, clear, -jnp.inf)
         choice = guard_choice(cfg, clear, gap, margin)
         if cfg.stall_break_time > 0:
             # (moving, and reversing no faster than NRMP may: a break backs away blind)
-            lo = -cfg.max_reverse_speed if v_lo is None else v_lo
             moves = (cands[:, 0] != 0.0) & (cands[:, 0] >= lo)
             moves = jnp.concatenate([jnp.zeros((1,), bool), moves])
             eligible = moves & (clear >= cfg.guard_threshold)

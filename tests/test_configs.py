@@ -62,16 +62,16 @@ def test_default_and_static_presets_share_the_stall_break_the_reversing_rule_and
     assert not default.planner.cfg.heading_sensitivity and default.planner.cfg.heading_sensitivity_stalled
     assert not default.planner.cfg.limit_first_accel and not default.planner.cfg.nrmp_config.first_rate
     assert static.perception_cfg.history_len == 30 and default.perception_cfg.history_len == 10
-    assert static.perception_cfg.memory_len == 256 and default.perception_cfg.memory_len == 0
+    assert static.perception_cfg.memory_len == 256 and default.perception_cfg.memory_len == 256
     # nothing else differs
     assert static.planner.cfg == default.planner.cfg
-    assert static.perception_cfg == dataclasses.replace(default.perception_cfg, history_len=30,
-                                                        memory_len=256)
+    assert static.perception_cfg == dataclasses.replace(default.perception_cfg, history_len=30)
     # the single-frame presets keep reversing and no break (the reference has neither)
     for name in ("neupan", "neupan_ref"):
         c = _compose("run_irsim", [f"planner={name}"])
         pc = sim.make_controller(name, c["planner"], c["robot"]).planner.cfg
         assert pc.stall_break_time == 0.0 and pc.reverse_heading_limit == pytest.approx(math.pi)
+        assert not pc.guard_calm_reverse and pc.guard_calm_reverse_speed is None
 
 
 @pytest.mark.parametrize("planner", PLANNERS)

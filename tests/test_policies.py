@@ -294,3 +294,59 @@ def test_stall_break_starts_only_in_a_calm_scene():
     busy = P.stall_break(cfg, state, jnp.int32(30), 30, jnp.zeros(3), pts,
                          jnp.array([[1.0, 0.0]]), jnp.ones(1, bool), jnp.array(False))
     assert not bool(busy.breaking)
+
+
+def test_guard_calm_reverse_rules(dune):
+    """``guard_calm_reverse``: a plan driving into a wall ahead triggers the guard; the reference
+    lies behind, so the candidate ending nearest it backs away at the grid's fastest reverse
+    speed. In a calm scene with the step's reverse bound 0 (turned off the route) no candidate
+    reverses; with reversing allowed (bound -0.3), with a mover near, or with the option off the
+    fast escape stays. ``guard_calm_reverse_speed`` caps the reverse speed in a calm scene."""
+    T, K = CFG.receding, 10
+    base = dict(guard_horizon=K, guard_speeds=(-1.0, -0.6, 0.0, 0.5, 1.0, 2.0), guard_turns=7)
+    wall = np.stack([np.full(31, 1.5), np.linspace(-1.5, 1.5, 31)], axis=1)
+    world = jnp.asarray(np.broadcast_to(wall, (T + 1, 31, 2)), jnp.float32)
+    valid = jnp.ones((T + 1, 31), bool)
+    pose = jnp.zeros(3, jnp.float32)
+    u = jnp.tile(jnp.array([[1.0, 0.0]], jnp.float32), (T, 1))
+    s = rollout(pose, u, CFG.step_time).astype(jnp.float32)
+    s_ref = jnp.stack([jnp.linspace(0.0, -1.5, T + 1), jnp.zeros(T + 1), jnp.zeros(T + 1)],
+                      axis=1).astype(jnp.float32)
+    clear0 = _true_clearance(np.zeros(3), wall)
+    assert clear0 == pytest.approx(0.7, abs=1e-5)
+
+    def guard(cfg, v_lo, calm):
+        fn = jax.jit(P.guard, static_argnums=0)
+        out = fn(cfg, dune, pose, u[0], u, s, jnp.float32(clear0), world, valid, s_ref,
+                 jnp.zeros((cfg.guard_unseen_frames, 3), jnp.float32),
+                 jnp.zeros((cfg.guard_unseen_frames,), bool), jnp.array(False), jnp.array(False),
+                 jnp.float32(v_lo), None if calm is None else jnp.asarray(calm))
+        assert bool(out.danger) and bool(out.escaped)
+        return np.asarray(out.action)
+
+    on = pl.PlannerConfig(**base, guard_calm_reverse=True)
+    off = pl.PlannerConfig(**base)
+    np.testing.assert_allclose(guard(off, -0.3, None), [-1.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(guard(on, -0.3, False), [-1.0, 0.0], atol=1e-6)  # a mover near
+    np.testing.assert_allclose(guard(on, -0.3, True), [-1.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(guard(on, 0.0, False), [-1.0, 0.0], atol=1e-6)  # a mover near
+    calm_off_route = guard(on, 0.0, True)
+    assert calm_off_route[0] >= 0.0  # turned off the route and calm: no reversing at all
+    np.testing.assert_allclose(guard(off, 0.0, True), [-1.0, 0.0], atol=1e-6)
+    # guard_calm_reverse_speed: in a calm scene no candidate backs away faster than the cap
+    capped = pl.PlannerConfig(**base, guard_calm_reverse_speed=0.6)
+    np.testing.assert_allclose(guard(capped, -0.3, True), [-0.6, 0.0], atol=1e-6)
+    np.testing.assert_allclose(guard(capped, -0.3, False), [-1.0, 0.0], atol=1e-6)
+    with pytest.raises(ValueError, match="guard_calm_reverse_speed"):
+        pl.PlannerConfig(**base, guard_calm_reverse_speed=-0.1)
+    with pytest.raises(ValueError, match="calm"):
+        guard(on, -0.3, None)
+
+
+def test_is_calm_means_no_fast_point_near():
+    cfg = pl.PlannerConfig(stall_break_radius=5.0, stall_break_static_speed=0.3)
+    pts = jnp.array([[2.0, 0.0], [8.0, 0.0]])
+    calm = lambda vel, valid: bool(P.is_calm(cfg, jnp.zeros(3), pts, jnp.asarray(vel), valid))
+    assert calm([[0.2, 0.0], [2.0, 0.0]], jnp.array([True, True]))  # the fast one is far
+    assert not calm([[0.4, 0.0], [0.0, 0.0]], jnp.array([True, True]))
+    assert calm([[0.4, 0.0], [0.0, 0.0]], jnp.array([False, True]))  # padding does not count

@@ -11,10 +11,11 @@ defaults:
 seed: 0                   # seed of the prediction's PRNG key (virtual point sampling)
 stall_d_max: 0.6          # m; a stall relaxes d_max only down to this (neupan: 0.3)
 # The guard: a 1 s look-ahead against the moving points; its escapes may back away at up to
-# 1 m/s (NRMP itself stays at max_reverse_speed 0.3)
+# 1 m/s from a mover near (NRMP itself stays at max_reverse_speed 0.3)
 guard_horizon: 10         # look-ahead steps (0 = off)
 guard_speeds: [-1.0, -0.6, 0.0, 0.5, 1.0, 2.0]  # m/s of the escape candidates
 guard_turns: 7            # turn rates of the escape candidates, evenly spaced in [-w_clip, w_clip]
+guard_calm_reverse: false  # true: with no fast point near, no escape reverses while turned off the route
 # Static obstacles the robot no longer sees (the lidar covers the front half-plane, the history
 # 1 s): no reversing while the heading is more than 60 degrees off the route's (outside the final
 # approach; the robot turns instead of backing along the route), and after 2 s stalled with no
@@ -29,6 +30,11 @@ stall_break_time: 2.0     # s at the stall counter's cap before a break (0: off)
 heading_sensitivity: false
 heading_sensitivity_stalled: true
 limit_first_accel: false
+# Static points it has seen are kept (perception step 11) after they leave the 1 s history: the
+# guard's escapes and the stall break back away and turn where the lidar does not look.
+# Measurements: docs/static_worlds.md#the-static-point-memory-in-the-default.
+perception:
+  memory_len: 256         # static-point memory slots (0: off)
 multiframe:               # mfneupan_jax.multiframe.MultiFrameConfig
   mode: union             # union (the paper's: every virtual point constrains every step) | time_indexed
   use_history: true       # past frames' points enter the multi-frame set

@@ -62,6 +62,10 @@ guard_slack: 0.1            # m/s of clearance allowance per second of look-ahea
 guard_unseen_speed: 0.0     # m/s
 guard_unseen_frames: 20     # past sensor poses remembered
 guard_unseen_trigger: false  # true: a plan reversing into unseen space also triggers the guard
+# true: with no point faster than stall_break_static_speed within stall_break_radius (calm), the
+# guard's candidates follow reverse_heading_limit too (none reverses while turned off the route)
+guard_calm_reverse: false
+guard_calm_reverse_speed: null  # m/s; in a calm scene the guard's candidates reverse no faster (null: no cap)
 # Stall break (docstring "Stall policy"): stalled at the counter's cap for stall_break_time s
 # with no point faster than stall_break_static_speed within stall_break_radius, the guard
 # executes its safest moving candidate for stall_break_steps steps. 0 = off (needs the guard).
