@@ -58,6 +58,7 @@ __all__ = [
     "MultiFrameSet",
     "assemble",
     "perceive_predict",
+    "memory_calm",
     "mf_planner_step",
     "bench_perception",
     "MfNeuPAN",
@@ -89,6 +90,12 @@ class MultiFrameConfig:
         default: it measured best in IR-SIM (see ``docs/ablations.md``, "Prediction").
       max_input_points: static padded raw input size of :class:`MfNeuPAN` (beyond it the
         points nearest the sensor inside its bands are kept).
+      memory_calm_radius, memory_calm_speed: with ``memory_calm_radius > 0`` the static memory's
+        points enter the set only while no current or history point faster than
+        ``memory_calm_speed`` (m/s) lies within ``memory_calm_radius`` (m) of the robot: among
+        movers the memory may hold where a mover stood still, and its points crowd the movers'
+        out of the set; in a calm scene it is what the robot has seen of what is behind it.
+        0: the memory's points always enter.
     """
 
     mode: str = "union"
@@ -100,6 +107,8 @@ class MultiFrameConfig:
     weight_decay: float = 1.0
     planner_velocities: bool = True
     max_input_points: int = 128
+    memory_calm_radius: float = 0.0
+    memory_calm_speed: float = 0.3
 
     def __post_init__(self):
         if self.mode not in _MODES:
@@ -109,6 +118,8 @@ class MultiFrameConfig:
                 raise ValueError(f"MultiFrameConfig.{name} must be >= 1")
         if self.weight_beta < 0 or self.weight_decay <= 0:
             raise ValueError("MultiFrameConfig: weight_beta >= 0 and weight_decay > 0 needed")
+        if self.memory_calm_radius < 0 or self.memory_calm_speed < 0:
+            raise ValueError("MultiFrameConfig: memory_calm_radius and memory_calm_speed must be >= 0")
 
 
 class MultiFrameSet(NamedTuple):
@@ -123,6 +134,20 @@ class MultiFrameSet(NamedTuple):
 
 def _speed(v):
     return jnp.sqrt(jnp.sum(v * v, axis=-1))
+
+
+def memory_calm(cfg: MultiFrameConfig, per: PerceptionOutput, pose) -> jax.Array:
+    """True when no current or history point faster than ``memory_calm_speed`` lies within
+    ``memory_calm_radius`` of the robot (the memory's points then enter the set)."""
+    pts, vel, msk = [per.points], [per.velocities], [per.mask]
+    if per.history_mask.shape[0] > 0:
+        pts.append(per.history_points)
+        vel.append(per.history_velocities)
+        msk.append(per.history_mask)
+    pts, vel, msk = jnp.concatenate(pts), jnp.concatenate(vel), jnp.concatenate(msk)
+    near = jnp.sum((pts - pose[None, :2]) ** 2, axis=-1) <= cfg.memory_calm_radius ** 2
+    fast = jnp.sum(vel * vel, axis=-1) > cfg.memory_calm_speed ** 2
+    return ~jnp.any(msk & near & fast)
 
 
 def assemble(cfg: MultiFrameConfig, qcfg: PredictionConfig, per: PerceptionOutput,
@@ -154,9 +179,12 @@ def assemble(cfg: MultiFrameConfig, qcfg: PredictionConfig, per: PerceptionOutpu
         sidx.append(jnp.full(per.history_mask.shape, -1, jnp.int32))
         src.append(jnp.ones(per.history_mask.shape, jnp.int32))
     if cfg.use_history and per.memory_mask.shape[0] > 0:
+        mem_mask = per.memory_mask
+        if cfg.memory_calm_radius > 0:
+            mem_mask = mem_mask & memory_calm(cfg, per, pose)
         pts.append(per.memory_points)
         vel.append(jnp.zeros_like(per.memory_points))
-        msk.append(per.memory_mask)
+        msk.append(mem_mask)
         w.append(jnp.ones(per.memory_mask.shape, jnp.float32))
         sidx.append(jnp.full(per.memory_mask.shape, -1, jnp.int32))
         src.append(jnp.full(per.memory_mask.shape, 3, jnp.int32))

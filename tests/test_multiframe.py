@@ -146,6 +146,16 @@ def test_static_memory_points_join_the_set_as_source_3():
     assert np.all(np.linalg.norm(mf.points[mem] - [3.0, 0.0], axis=1) < 0.35)
     off = MF.MultiFrameConfig(max_points=400, use_history=False)
     assert not np.any(np.asarray(MF.assemble(off, qcfg, per, pred, jnp.zeros(3)).mask))
+    # memory_calm_radius: a fast point 2.2 m away keeps the memory out; at rest it comes back
+    calm = MF.MultiFrameConfig(max_points=400, memory_calm_radius=5.0)
+    M = per.mask.shape[0]
+    pts, vel, msk = np.zeros((M, 2), np.float32), np.zeros((M, 2), np.float32), np.zeros(M, bool)
+    pts[0], vel[0], msk[0] = [2.0, 1.0], [0.8, 0.0], True
+    busy = per._replace(points=pts, velocities=vel, mask=msk)
+    in_set = lambda p: int(np.sum(np.asarray(  # noqa: E731
+        (lambda s: s.mask & (s.source == 3))(MF.assemble(calm, qcfg, p, pred, jnp.zeros(3))))))
+    assert in_set(busy) == 0
+    assert in_set(busy._replace(velocities=np.zeros_like(vel))) == mem.sum()
 
 
 def test_no_recompile_and_vmap():
@@ -344,3 +354,28 @@ def test_unseen_guard_takes_the_perception_view():
     assert tuple(pc.guard_unseen_sensor) == (0.2, 0.1, 0.3)
     mine = MF.MfNeuPAN.from_dict(dict(c["planner"], guard_unseen_fov_range=4.0), c["robot"])
     assert mine.planner.cfg.guard_unseen_fov_range == 4.0
+
+
+def test_memory_points_enter_only_in_a_calm_scene():
+    """``memory_calm_radius``: the static memory's points join the set while no current or
+    history point faster than ``memory_calm_speed`` is within the radius; a fast point near
+    keeps them out, a fast point far or a slow one does not; radius 0: always in."""
+    PerceptionOutput = P.PerceptionOutput
+
+    def per(cur_vel, cur_pt=(3.0, 0.0)):
+        fields = dict.fromkeys(PerceptionOutput._fields)
+        fields.update(
+            points=jnp.array([cur_pt], jnp.float32), velocities=jnp.array([cur_vel], jnp.float32),
+            mask=jnp.ones((1,), bool), history_points=jnp.zeros((0, 2), jnp.float32),
+            history_velocities=jnp.zeros((0, 2), jnp.float32), history_mask=jnp.zeros((0,), bool),
+            memory_points=jnp.array([[-2.0, 0.0], [-2.0, 1.0]], jnp.float32),
+            memory_mask=jnp.array([True, False]))
+        return PerceptionOutput(**fields)
+
+    pose = jnp.zeros(3)
+    cfg = MF.MultiFrameConfig(memory_calm_radius=5.0, memory_calm_speed=0.3)
+    assert bool(MF.memory_calm(cfg, per((0.2, 0.0)), pose))
+    assert not bool(MF.memory_calm(cfg, per((0.5, 0.0)), pose))
+    assert bool(MF.memory_calm(cfg, per((0.5, 0.0), cur_pt=(8.0, 0.0)), pose))
+    with pytest.raises(ValueError, match="memory_calm"):
+        MF.MultiFrameConfig(memory_calm_radius=-1.0)

@@ -31,7 +31,8 @@ heading_sensitivity: false
 heading_sensitivity_stalled: true
 limit_first_accel: false
 # Static points it has seen are kept (perception step 11) after they leave the 1 s history: the
-# guard's escapes and the stall break back away and turn where the lidar does not look.
+# guard's escapes and the stall break back away and turn where the lidar does not look. They
+# enter the multi-frame set only while no mover is near (multiframe.memory_calm_radius).
 # Measurements: docs/static_worlds.md#the-static-point-memory-in-the-default.
 perception:
   memory_len: 256         # static-point memory slots (0: off)
@@ -45,3 +46,5 @@ multiframe:               # mfneupan_jax.multiframe.MultiFrameConfig
   weight_decay: 1.0       # per-step factor of virtual point weights
   planner_velocities: true  # the planner moves current/history points by t dt v_hat
   max_input_points: 128   # raw points per frame (IR-SIM: 100 beams); beyond it the nearest in-band points are kept
+  memory_calm_radius: 5.0  # m; the static memory's points enter the set only with no point faster than
+  memory_calm_speed: 0.3   # m/s this within that radius (among movers it may hold where one stood still; 0 radius: always)
