@@ -72,9 +72,9 @@ Pipeline of :func:`perceive` (one frame)
     the sensor at the current pose) are dropped when ``prune_history_in_fov``: the current scan
     observes that region, so only obstacles that left the view are remembered.
 11. *Static-point memory* (``memory_len > 0``; 0 here, 256 in ``planner=mfneupan``): the
-    history forgets a point ``H`` frames after it was last seen. When it drops a point whose track was confirmed and
-    slower than ``memory_max_speed`` when it was pushed (by default the points reported static,
-    at zero velocity), the point moves, at the position where it was seen, into a memory of
+    history forgets a point ``H`` frames after it was last seen. When it drops a point whose
+    track was confirmed and slower than ``memory_max_speed`` when it was pushed (by default the
+    points reported static, at zero velocity), the point moves, at the position where it was seen, into a memory of
     ``S`` world-frame slots, at most one per ``memory_cell`` grid cell (a free slot, else the
     oldest). A memory point is forgotten ``memory_time`` seconds after it was last seen, when it
     is farther than ``memory_range`` from the robot, or when it is in the field of view (pruned
