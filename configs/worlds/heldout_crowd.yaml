@@ -1,6 +1,6 @@
 # Held-out world (never used to choose a setting; docs/heldout_worlds.md): a dense crowd. 24
-# small movers (radius 0.3-0.6 m, up to 1.0 m/s) wander in a 30 m x 30 m square that the robot
-# crosses on its diagonal (42 m); no static obstacle. Positions and goals are drawn from the seed.
+# small movers (radius 0.3-0.6 m, up to 1.0 m/s) wander in a 21 m x 21 m square around the middle
+# of the robot's diagonal route (42 m); no static obstacle. Positions and goals are drawn from the seed.
 world:
   width: 44
   height: 44

@@ -1,6 +1,6 @@
 # Held-out world (never used to choose a setting; docs/heldout_worlds.md): a warehouse floor.
-# Two rows of static shelves (4 m x 1.2 m) with 4 m aisles across a 50 m route, and 6 diff-drive
-# movers (radius 0.5 m, up to 1.0 m/s) wandering between them; start -> goal straight across.
+# 10 static shelves (1.2 m x 4 m) staggered on both sides of a 50 m route, 4 m apart along it,
+# and 6 diff-drive movers (radius 0.5 m, up to 1.0 m/s) wandering between them; start -> goal.
 # Mover positions and goals are drawn from the seed.
 world:
   width: 58
@@ -24,7 +24,7 @@ robot:
       - {type: 'lidar2d', range_min: 0, range_max: 10, angle_range: 3.1415926, number: 100, noise: False}
 
 obstacle:
-  - number: 10           # shelves: two staggered rows across the route (y 15.5..24.5)
+  - number: 10           # shelves: on the route's sides (y 15.5..19.5, 20.5..24.5) and further out
     distribution: {name: 'manual'}
     shape:
       - {name: 'rectangle', length: 1.2, width: 4.0}
