@@ -48,6 +48,7 @@ import numpy as np
 from jax import lax
 
 from mfneupan_jax import perception as perception_lib
+from mfneupan_jax import policies
 from mfneupan_jax import prediction as prediction_lib
 from mfneupan_jax.config import ConfigError, from_dict
 from mfneupan_jax.perception import PerceptionConfig, PerceptionOutput, PerceptionState
@@ -144,10 +145,9 @@ def memory_calm(cfg: MultiFrameConfig, per: PerceptionOutput, pose) -> jax.Array
         pts.append(per.history_points)
         vel.append(per.history_velocities)
         msk.append(per.history_mask)
-    pts, vel, msk = jnp.concatenate(pts), jnp.concatenate(vel), jnp.concatenate(msk)
-    near = jnp.sum((pts - pose[None, :2]) ** 2, axis=-1) <= cfg.memory_calm_radius ** 2
-    fast = jnp.sum(vel * vel, axis=-1) > cfg.memory_calm_speed ** 2
-    return ~jnp.any(msk & near & fast)
+    return ~policies.fast_point_near(pose, jnp.concatenate(pts), jnp.concatenate(vel),
+                                     jnp.concatenate(msk), cfg.memory_calm_radius,
+                                     cfg.memory_calm_speed)
 
 
 def assemble(cfg: MultiFrameConfig, qcfg: PredictionConfig, per: PerceptionOutput,

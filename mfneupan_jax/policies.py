@@ -118,7 +118,7 @@ if TYPE_CHECKING:
 __all__ = [
     "min_clearance", "guard_controls", "lookahead_clearance", "guard_choice", "polygon_samples",
     "unseen_margin", "shift_reference", "detour_offset", "Stall", "stall_update", "los_turn",
-    "remember_sensor_pose", "is_calm", "StallBreak", "stall_break", "Action", "guard", "escape",
+    "remember_sensor_pose", "fast_point_near", "is_calm", "StallBreak", "stall_break", "Action", "guard", "escape",
     "stop_rule",
 ]
 
@@ -329,13 +329,19 @@ def remember_sensor_pose(cfg: "PlannerConfig", pose, seen_poses, seen_valid):
     return seen_poses, seen_valid
 
 
+def fast_point_near(pose, pts, vel, valid, radius, speed):
+    """True when a valid point faster than ``speed`` lies within ``radius`` of the robot."""
+    near = jnp.sum((pts - pose[None, :2]) ** 2, axis=-1) <= radius ** 2
+    fast = jnp.sum(vel ** 2, axis=-1) > speed ** 2
+    return jnp.any(valid & near & fast)
+
+
 def is_calm(cfg: "PlannerConfig", pose, pts, vel, valid):
     """True when no valid point faster than ``stall_break_static_speed`` lies within
     ``stall_break_radius`` of the robot: nothing near moves, so waiting changes nothing and
     backing away is blind (the stall break, ``guard_calm_reverse``)."""
-    near = jnp.sum((pts - pose[None, :2]) ** 2, axis=-1) <= cfg.stall_break_radius ** 2
-    fast = jnp.sum(vel ** 2, axis=-1) > cfg.stall_break_static_speed ** 2
-    return ~jnp.any(valid & near & fast)
+    return ~fast_point_near(pose, pts, vel, valid, cfg.stall_break_radius,
+                            cfg.stall_break_static_speed)
 
 
 class StallBreak(NamedTuple):
