@@ -312,10 +312,11 @@ class _Inputs(NamedTuple):
     pw: jax.Array  # (N_d,) NRMP penalty weights
     sidx: jax.Array  # (N_d,) int32 step indices (-1: every step)
     d_valid: jax.Array  # (N_d,) valid among the kept
+    nrmp: jax.Array  # (N_d,) constrain NRMP (False: the guard's look-ahead only)
 
 
 def _inputs(cfg: PlannerConfig, pose, points, mask, velocities, point_weights, step_index,
-            dtype) -> _Inputs:
+            dtype, nrmp_mask=None) -> _Inputs:
     """Step 1: mask non-finite points, fill the optional inputs, keep the ``N_d`` nearest."""
     points = jnp.asarray(points, dtype)
     N = points.shape[0]
@@ -331,7 +332,8 @@ def _inputs(cfg: PlannerConfig, pose, points, mask, velocities, point_weights, s
     pw = jnp.where(valid, pw, 0.0)
     n_d = min(cfg.dune_max_num, N)
     idx, d_valid = _downsample(valid, n_d, jnp.sum((points - pose[None, :2]) ** 2, axis=-1))
-    return _Inputs(valid, points[idx], vel[idx], pw[idx], sidx[idx], d_valid)
+    nrmp = jnp.ones((N,), bool) if nrmp_mask is None else jnp.asarray(nrmp_mask, bool)
+    return _Inputs(valid, points[idx], vel[idx], pw[idx], sidx[idx], d_valid, nrmp[idx])
 
 
 def _reference_stage(cfg: PlannerConfig, dune: DuneParams, state: PlannerState, pose,
@@ -341,7 +343,8 @@ def _reference_stage(cfg: PlannerConfig, dune: DuneParams, state: PlannerState, 
     ref = _reference(cfg, state.path, pose, state.progress)
     stall = policies.stall_update(cfg, state.stall, state.step_count, state.progress, ref)
     offset, offset_hold = policies.detour_offset(
-        cfg, dune, ref, state.offset, state.offset_hold, inp.pts, inp.d_valid & (inp.sidx == -1),
+        cfg, dune, ref, state.offset, state.offset_hold, inp.pts,
+        inp.d_valid & inp.nrmp & (inp.sidx == -1),
         stall.long,
     )
     s_ref = policies.shift_reference(ref.s_ref, offset)
@@ -440,6 +443,7 @@ def step(
     velocities=None,
     point_weights=None,
     step_index=None,
+    nrmp_mask=None,
 ) -> PlannerOutput:
     """One control step (pure; jit with ``cfg`` static). See the module docstring.
 
@@ -453,19 +457,23 @@ def step(
       point_weights: optional ``(N,)`` multipliers of each point's NRMP penalty (default 1).
       step_index: optional ``(N,)`` int: ``-1`` every horizon step, ``j`` only step ``j``
         (``0``: the current pose only).
+      nrmp_mask: optional ``(N,)`` bool; ``False``: the point constrains neither NRMP nor the
+        detour, only the guard's look-ahead (and so the stall break's): what the robot remembers
+        behind it among movers (``MultiFrameConfig.memory_guard``). Default: every point does.
     """
     dune = params.dune
     dtype = state.path.points.dtype
     pose = jnp.asarray(pose, dtype)
     seen_poses, seen_valid = policies.remember_sensor_pose(cfg, pose, state.seen_poses,
                                                            state.seen_valid)
-    inp = _inputs(cfg, pose, points, mask, velocities, point_weights, step_index, dtype)
+    inp = _inputs(cfg, pose, points, mask, velocities, point_weights, step_index, dtype, nrmp_mask)
     ref, stall, offset, offset_hold = _reference_stage(cfg, dune, state, pose, inp)
     s_bar, u_bar, warm = _warm_start(cfg, state, pose, stall.restart, dtype)
     world, step_valid = _moved_points(cfg, inp, dtype)
+    nrmp_valid = step_valid if nrmp_mask is None else step_valid & inp.nrmp[None, :]
     weights = _relaxed_weights(cfg, params.weights, stall.relax)
     v_lo = _reverse_bound(cfg, pose, ref)
-    pan = pan_lib.solve(cfg, weights, dune, pose, state.last_action, ref, world, step_valid,
+    pan = pan_lib.solve(cfg, weights, dune, pose, state.last_action, ref, world, nrmp_valid,
                         inp.pw, s_bar, u_bar, warm,
                         v_min=None if cfg.reverse_heading_limit >= np.pi else v_lo,
                         heading_gain=_heading_gain(cfg, stall, dtype))

@@ -657,3 +657,27 @@ def test_heading_sensitivity_only_while_stalled(dune):
     assert np.abs(want - plan(off, cap)[0]).max() > 1e-2
     with pytest.raises(ValueError, match="stall policy"):
         dataclasses.replace(off, heading_sensitivity_stalled=True, stall_policy=False)
+
+
+def test_guard_only_points_reach_the_guard_not_nrmp(params):
+    """``nrmp_mask=False`` rows (the memory behind the robot among movers): NRMP and the detour
+    plan as if they were absent, the guard's look-ahead checks them."""
+    cfg = pl.PlannerConfig(**_GUARD)
+    path = pl.make_path(cfg, [[0, 0, 0], [10, 0, 0]])
+    state = pl.init_state(cfg, path, jnp.zeros(3))
+    pose = jnp.zeros(3)
+    far = [[6.0, 4.0]]
+    ahead = far + [[1.6, 0.0]]  # 0.8 m in front of the robot's front edge, on the route
+    P, M, V, W, S = _padded(ahead)
+    base = pl.step_jit(params, cfg, state, pose, *_padded(far))
+    both = pl.step_jit(params, cfg, state, pose, P, M, V, W, S)
+    only = pl.step(params, cfg, state, pose, P, M, V, W, S, nrmp_mask=np.arange(len(P)) != 1)
+    # NRMP's plan is the one without the point; with it NRMP slows down in front of it
+    np.testing.assert_allclose(np.asarray(only.opt_controls), np.asarray(base.opt_controls), atol=1e-5)
+    assert float(both.opt_controls[:, 0].sum()) < float(base.opt_controls[:, 0].sum()) - 0.5
+    # the guard sees the point: the plan driving into it is replaced by a safe constant control
+    assert not bool(base.stats.danger) and bool(only.stats.danger) and bool(only.stats.escape)
+    assert float(only.action[0]) < float(base.action[0])
+    # every row True is the default
+    dflt = pl.step(params, cfg, state, pose, P, M, V, W, S, nrmp_mask=np.ones(len(P), bool))
+    np.testing.assert_allclose(np.asarray(dflt.action), np.asarray(both.action), atol=1e-6)
