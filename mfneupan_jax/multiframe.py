@@ -23,6 +23,8 @@ points first (nearest first), then the history and virtual candidates nearest th
     and history (and memory) points constrain every step.
 
 * ``source``: 0 current, 1 history, 2 virtual, 3 static memory.
+* ``nrmp``: which entries constrain NRMP; the rest (memory points outside a calm scene, with
+  ``memory_guard``) are checked by the planner's guard look-ahead only.
 
 The planner receives zero point velocities (the motion is in the virtual points) unless
 ``planner_velocities`` is set; then current and history points carry their estimated velocity
@@ -97,6 +99,14 @@ class MultiFrameConfig:
         movers the memory may hold where a mover stood still, and its points crowd the movers'
         out of the set; in a calm scene it is what the robot has seen of what is behind it.
         0: the memory's points always enter.
+      memory_gate: where the calm gate looks: ``"robot"`` (default) within ``memory_calm_radius``
+        of the robot, the whole memory in or out; ``"point"``: around each memory point, which
+        enters unless such a fast point lies within the radius of it (of the
+        ``_GATE_POINTS`` fast points nearest the robot).
+      memory_guard: with the calm gate, memory points outside a calm scene still enter the set,
+        for the planner's guard only (``MultiFrameSet.nrmp`` False): its escapes back away from
+        a mover at up to 1 m/s, blind, and without them backed into static obstacles the memory
+        held (``docs/paper_tables.md``, case 4). NRMP still sees them only in a calm scene.
     """
 
     mode: str = "union"
@@ -110,8 +120,14 @@ class MultiFrameConfig:
     max_input_points: int = 128
     memory_calm_radius: float = 0.0
     memory_calm_speed: float = 0.3
+    memory_gate: str = "robot"
+    memory_guard: bool = False
 
     def __post_init__(self):
+        if self.memory_gate not in ("robot", "point"):
+            raise ValueError(f"MultiFrameConfig.memory_gate must be 'robot' or 'point', got {self.memory_gate!r}")
+        if self.memory_guard and self.memory_calm_radius <= 0:
+            raise ValueError("MultiFrameConfig.memory_guard needs the calm gate (memory_calm_radius > 0)")
         if self.mode not in _MODES:
             raise ValueError(f"MultiFrameConfig.mode must be one of {_MODES}, got {self.mode!r}")
         for name in ("max_sources", "max_points", "horizon", "max_input_points"):
@@ -130,6 +146,7 @@ class MultiFrameSet(NamedTuple):
     step_index: jax.Array  # (P,) int32, -1 every step, j only step j
     mask: jax.Array  # (P,) bool
     source: jax.Array  # (P,) int32: 0 current, 1 history, 2 virtual, 3 static memory
+    nrmp: jax.Array  # (P,) bool: constrains NRMP (False: the guard's look-ahead only)
     num_candidates: jax.Array  # () int32 valid candidates before the nearest-P cap
 
 
@@ -137,17 +154,28 @@ def _speed(v):
     return jnp.sqrt(jnp.sum(v * v, axis=-1))
 
 
+_GATE_POINTS = 64  # fast points (nearest the robot) the per-point memory gate checks
+
+
 def memory_calm(cfg: MultiFrameConfig, per: PerceptionOutput, pose) -> jax.Array:
-    """True when no current or history point faster than ``memory_calm_speed`` lies within
-    ``memory_calm_radius`` of the robot (the memory's points then enter the set)."""
+    """The calm gate of the static memory (its points then enter the set). ``memory_gate =
+    "robot"``: ``()`` True when no current or history point faster than ``memory_calm_speed``
+    lies within ``memory_calm_radius`` of the robot; ``"point"``: ``(S,)`` True for each memory
+    point with no such fast point within the radius of it."""
     pts, vel, msk = [per.points], [per.velocities], [per.mask]
     if per.history_mask.shape[0] > 0:
         pts.append(per.history_points)
         vel.append(per.history_velocities)
         msk.append(per.history_mask)
-    return ~policies.fast_point_near(pose, jnp.concatenate(pts), jnp.concatenate(vel),
-                                     jnp.concatenate(msk), cfg.memory_calm_radius,
-                                     cfg.memory_calm_speed)
+    pts, vel, msk = jnp.concatenate(pts), jnp.concatenate(vel), jnp.concatenate(msk)
+    if cfg.memory_gate == "robot":
+        return ~policies.fast_point_near(pose, pts, vel, msk, cfg.memory_calm_radius,
+                                         cfg.memory_calm_speed)
+    fast = msk & (jnp.sum(vel * vel, axis=-1) > cfg.memory_calm_speed ** 2)
+    k = min(_GATE_POINTS, pts.shape[0])
+    top, sel = lax.top_k(jnp.where(fast, -jnp.sum((pts - pose[None, :2]) ** 2, axis=-1), -jnp.inf), k)
+    d2 = jnp.sum((per.memory_points[:, None, :] - pts[sel][None]) ** 2, axis=-1)  # (S, k)
+    return ~jnp.any(jnp.isfinite(top)[None] & (d2 <= cfg.memory_calm_radius ** 2), axis=-1)
 
 
 def assemble(cfg: MultiFrameConfig, qcfg: PredictionConfig, per: PerceptionOutput,
@@ -171,6 +199,7 @@ def assemble(cfg: MultiFrameConfig, qcfg: PredictionConfig, per: PerceptionOutpu
     if cfg.mode == "time_indexed" and predicted is not None:
         sidx = [jnp.where(predicted & per.mask, 0, -1).astype(jnp.int32)]
     src = [jnp.zeros(per.mask.shape, jnp.int32)]
+    nrmp = [jnp.ones(per.mask.shape, bool)]
     if cfg.use_history and per.history_mask.shape[0] > 0:
         pts.append(per.history_points)
         vel.append(per.history_velocities)
@@ -178,10 +207,14 @@ def assemble(cfg: MultiFrameConfig, qcfg: PredictionConfig, per: PerceptionOutpu
         w.append(base_weight(per.history_velocities))
         sidx.append(jnp.full(per.history_mask.shape, -1, jnp.int32))
         src.append(jnp.ones(per.history_mask.shape, jnp.int32))
+        nrmp.append(jnp.ones(per.history_mask.shape, bool))
     if cfg.use_history and per.memory_mask.shape[0] > 0:
-        mem_mask = per.memory_mask
+        mem_mask = mem_nrmp = per.memory_mask
         if cfg.memory_calm_radius > 0:
-            mem_mask = mem_mask & memory_calm(cfg, per, pose)
+            mem_nrmp = mem_mask & memory_calm(cfg, per, pose)
+            if not cfg.memory_guard:
+                mem_mask = mem_nrmp
+        nrmp.append(mem_nrmp)
         pts.append(per.memory_points)
         vel.append(jnp.zeros_like(per.memory_points))
         msk.append(mem_mask)
@@ -203,9 +236,11 @@ def assemble(cfg: MultiFrameConfig, qcfg: PredictionConfig, per: PerceptionOutpu
     w.append(base_weight(pv) * jnp.power(jnp.float32(cfg.weight_decay), step.astype(jnp.float32)))
     sidx.append(vstep.astype(jnp.int32))
     src.append(jnp.full((S * N,), 2, jnp.int32))
+    nrmp.append(jnp.ones((S * N,), bool))
 
     pts, vel, msk = jnp.concatenate(pts), jnp.concatenate(vel), jnp.concatenate(msk)
     w, sidx, src = jnp.concatenate(w), jnp.concatenate(sidx), jnp.concatenate(src)
+    nrmp = jnp.concatenate(nrmp)
     rel = pts - pose[None, :2]
     d2 = jnp.sum(rel * rel, axis=-1)
     P = min(cfg.max_points, pts.shape[0])
@@ -222,6 +257,7 @@ def assemble(cfg: MultiFrameConfig, qcfg: PredictionConfig, per: PerceptionOutpu
         step_index=keep(sidx, -1),
         mask=m,
         source=keep(src, -1),
+        nrmp=keep(nrmp, False) & m,
         num_candidates=jnp.sum(msk.astype(jnp.int32)),
     )
     if P < cfg.max_points:  # fewer candidates than slots: pad
@@ -373,7 +409,7 @@ def mf_planner_step(pparams, plcfg, pcfg: PerceptionConfig, qcfg: PredictionConf
     # virtual points already sit at future positions: the planner does not move them again
     vel = jnp.where((mf.source == 2)[:, None], 0.0, mf.velocities) if mcfg.planner_velocities else None
     out = planner_lib.step(pparams, plcfg, plstate, pose, mf.points, mf.mask, vel, mf.weights,
-                           mf.step_index)
+                           mf.step_index, nrmp_mask=mf.nrmp if mcfg.memory_guard else None)
     return out, pstate, key, mf, per
 
 

@@ -156,6 +156,13 @@ def test_static_memory_points_join_the_set_as_source_3():
         (lambda s: s.mask & (s.source == 3))(MF.assemble(calm, qcfg, p, pred, jnp.zeros(3))))))
     assert in_set(busy) == 0
     assert in_set(busy._replace(velocities=np.zeros_like(vel))) == mem.sum()
+    # memory_guard: among movers the memory stays in the set for the guard only (nrmp False)
+    guard = MF.MultiFrameConfig(max_points=400, memory_calm_radius=5.0, memory_guard=True)
+    for p, for_nrmp in ((busy, False), (busy._replace(velocities=np.zeros_like(vel)), True)):
+        s = jax.tree.map(np.asarray, MF.assemble(guard, qcfg, p, pred, jnp.zeros(3)))
+        in_mem = s.mask & (s.source == 3)
+        assert in_mem.sum() == mem.sum() and np.all(s.nrmp[in_mem] == for_nrmp)
+        assert np.all(s.nrmp[s.mask & (s.source != 3)]) and not np.any(s.nrmp[~s.mask])
 
 
 def test_no_recompile_and_vmap():
@@ -377,5 +384,14 @@ def test_memory_points_enter_only_in_a_calm_scene():
     assert bool(MF.memory_calm(cfg, per((0.2, 0.0)), pose))
     assert not bool(MF.memory_calm(cfg, per((0.5, 0.0)), pose))
     assert bool(MF.memory_calm(cfg, per((0.5, 0.0), cur_pt=(8.0, 0.0)), pose))
+    # memory_gate="point": the radius around each memory point ((-2, 0); the second is masked)
+    loc = MF.MultiFrameConfig(memory_calm_radius=2.0, memory_gate="point")
+    assert np.asarray(MF.memory_calm(loc, per((0.5, 0.0)), pose)).tolist() == [True, True]
+    assert np.asarray(MF.memory_calm(loc, per((0.5, 0.0), cur_pt=(-1.0, 0.5)), pose))[0] == False  # noqa: E712
+    assert np.asarray(MF.memory_calm(loc, per((0.2, 0.0), cur_pt=(-1.0, 0.5)), pose))[0] == True  # noqa: E712
+    with pytest.raises(ValueError, match="memory_guard"):
+        MF.MultiFrameConfig(memory_guard=True)
+    with pytest.raises(ValueError, match="memory_gate"):
+        MF.MultiFrameConfig(memory_gate="scene")
     with pytest.raises(ValueError, match="memory_calm"):
         MF.MultiFrameConfig(memory_calm_radius=-1.0)

@@ -48,3 +48,5 @@ multiframe:               # mfneupan_jax.multiframe.MultiFrameConfig
   max_input_points: 128   # raw points per frame (IR-SIM: 100 beams); beyond it the nearest in-band points are kept
   memory_calm_radius: 5.0  # m; the static memory's points enter the set only with no point faster than
   memory_calm_speed: 0.3   # m/s this within that radius (among movers it may hold where one stood still; 0 radius: always)
+  memory_gate: robot       # robot: the radius around the robot (all memory in or out) | point: around each memory point
+  memory_guard: false      # true: outside a calm scene the memory's points still reach the guard (not NRMP)
