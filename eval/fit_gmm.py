@@ -64,7 +64,11 @@ def main(cfg: DictConfig) -> dict:
     preset = {"defaults": ["gmm", "_self_"], **fit}
     out = _abs(c["out"])
     out.parent.mkdir(parents=True, exist_ok=True)
-    header = f"# Fitted by eval/fit_gmm.py from {n} lateral deviations ({len(trajs)} trajectories).\n"
+    source = (f"trajectories={c['trajectories']}" if c["trajectories"] else
+              f"world={c['world']} episodes={c['episodes']} seed_start={c['seed_start']} steps={c['steps']}")
+    header = (f"# Fitted by eval/fit_gmm.py from {n} lateral deviations ({len(trajs)} trajectories):\n"
+              f"#   python eval/fit_gmm.py {source} dt={c['dt']} horizon={c['horizon']} "
+              f"min_speed={c['min_speed']} n_components={c['n_components']} seed={c['seed']}\n")
     out.write_text(header + yaml.safe_dump(preset, sort_keys=False))
     log.info("wrote %s: %s", out, fit)
     print(yaml.safe_dump(fit, sort_keys=False))

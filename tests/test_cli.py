@@ -187,3 +187,30 @@ def test_host_devices_per_core_forces_a_device_per_core_unless_flags_are_set(mon
     monkeypatch.delenv("NPROC")
     cli.host_devices_per_core()
     assert os.environ["XLA_FLAGS"] == "--xla_cpu_multi_thread_eigen=false" and "NPROC" not in os.environ
+
+
+def test_fit_gmm_writes_a_preset_that_names_its_command(tmp_path):
+    """eval/fit_gmm.py on recorded tracks: a prediction preset whose header is the command that
+    refits it, loadable as a PredictionConfig (the shipped gmm_fitted_*.yaml are such files)."""
+    import numpy as np  # noqa: PLC0415
+    import yaml  # noqa: PLC0415
+
+    from mfneupan_jax.prediction import PredictionConfig  # noqa: PLC0415
+
+    rng = np.random.default_rng(0)
+    t = np.arange(200)[:, None] * 0.1
+    tracks = {f"t{i}": np.concatenate([0.6 * t, 0.05 * rng.normal(size=(200, 1)).cumsum(0) * 0.1], 1)
+              for i in range(4)}
+    np.savez(tmp_path / "tracks.npz", **tracks)
+    out = tmp_path / "gmm_fit.yaml"
+    res = _run("eval/fit_gmm.py", f"trajectories={tmp_path / 'tracks.npz'}", f"out={out}", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    text = out.read_text()
+    assert "#   python eval/fit_gmm.py trajectories=" in text.splitlines()[1]
+    preset = yaml.safe_load(text)
+    assert preset["defaults"] == ["gmm", "_self_"] and len(preset["means"]) == 3
+    PredictionConfig(mode="gmm", means=tuple(preset["means"]), variances=tuple(preset["variances"]),
+                     weights=tuple(preset["weights"]))
+    for world in ("dyna_obs", "dyna_non_obs"):
+        shipped = ROOT / "configs" / "prediction" / f"gmm_fitted_{world}.yaml"
+        assert f"world=../shared/anchors/irsim_worlds/{world}/env.yaml" in shipped.read_text()
