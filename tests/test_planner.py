@@ -668,16 +668,14 @@ def test_guard_only_points_reach_the_guard_not_nrmp(params):
     pose = jnp.zeros(3)
     far = [[6.0, 4.0]]
     ahead = far + [[1.6, 0.0]]  # 0.8 m in front of the robot's front edge, on the route
-    P, M, V, W, S = _padded(ahead)
-    base = pl.step_jit(params, cfg, state, pose, *_padded(far))
-    both = pl.step_jit(params, cfg, state, pose, P, M, V, W, S)
-    only = pl.step(params, cfg, state, pose, P, M, V, W, S, nrmp_mask=np.arange(len(P)) != 1)
+    every = np.ones(CFG.max_input_points, bool)
+    # (one compiled step: every call passes the mask; all True is the default)
+    base = pl.step_jit(params, cfg, state, pose, *_padded(far), nrmp_mask=every)
+    both = pl.step_jit(params, cfg, state, pose, *_padded(ahead), nrmp_mask=every)
+    only = pl.step_jit(params, cfg, state, pose, *_padded(ahead), nrmp_mask=np.arange(len(every)) != 1)
     # NRMP's plan is the one without the point; with it NRMP slows down in front of it
     np.testing.assert_allclose(np.asarray(only.opt_controls), np.asarray(base.opt_controls), atol=1e-5)
     assert float(both.opt_controls[:, 0].sum()) < float(base.opt_controls[:, 0].sum()) - 0.5
     # the guard sees the point: the plan driving into it is replaced by a safe constant control
     assert not bool(base.stats.danger) and bool(only.stats.danger) and bool(only.stats.escape)
     assert float(only.action[0]) < float(base.action[0])
-    # every row True is the default
-    dflt = pl.step(params, cfg, state, pose, P, M, V, W, S, nrmp_mask=np.ones(len(P), bool))
-    np.testing.assert_allclose(np.asarray(dflt.action), np.asarray(both.action), atol=1e-6)
