@@ -409,7 +409,7 @@ def mf_planner_step(pparams, plcfg, pcfg: PerceptionConfig, qcfg: PredictionConf
     # virtual points already sit at future positions: the planner does not move them again
     vel = jnp.where((mf.source == 2)[:, None], 0.0, mf.velocities) if mcfg.planner_velocities else None
     out = planner_lib.step(pparams, plcfg, plstate, pose, mf.points, mf.mask, vel, mf.weights,
-                           mf.step_index, nrmp_mask=mf.nrmp if mcfg.memory_guard else None)
+                           mf.step_index, nrmp_mask=mf.nrmp)
     return out, pstate, key, mf, per
 
 

@@ -470,7 +470,7 @@ def step(
     ref, stall, offset, offset_hold = _reference_stage(cfg, dune, state, pose, inp)
     s_bar, u_bar, warm = _warm_start(cfg, state, pose, stall.restart, dtype)
     world, step_valid = _moved_points(cfg, inp, dtype)
-    nrmp_valid = step_valid if nrmp_mask is None else step_valid & inp.nrmp[None, :]
+    nrmp_valid = step_valid & inp.nrmp[None, :]
     weights = _relaxed_weights(cfg, params.weights, stall.relax)
     v_lo = _reverse_bound(cfg, pose, ref)
     pan = pan_lib.solve(cfg, weights, dune, pose, state.last_action, ref, world, nrmp_valid,
