@@ -17,7 +17,9 @@ spawned process); a seed there draws a different scene than IR-SIM's, the same f
 the successes' mean path with a bootstrap interval, the paper's number beside it; per pair of a
 table's planners: McNemar p and the path ratio on the seeds both complete
 (``mfneupan_jax.sim.paper``). Writes ``paper_tables.json`` (every episode), ``paper_tables.md``
-and ``paper_tables.png`` to ``out_dir`` (default: the hydra run directory).
+and ``paper_tables.png`` to ``out_dir`` (default: the hydra run directory). While it runs, the
+cells finished so far are in ``out_dir/paper_tables.partial.json``: after a stop,
+``reuse=<that file>`` (with the same ``out_dir`` or another) runs only the rest.
 """
 
 from __future__ import annotations
@@ -161,6 +163,27 @@ def _worker_cell(index: int, job: dict) -> dict:
     return run_cell(job, on_step, lambda ep: _EVENTS.put(("episode", index, outcome(ep))))
 
 
+def cell_record(job: dict, rep: dict) -> dict:
+    """One finished cell as the report stores it (``reuse=`` reads it back)."""
+    s = rep["summary"]
+    return {**{k: job[k] for k in ("case", "variants", "controller", "overrides", "world", "route",
+                                   "planner", "seeds", "engine")},
+            "wall_s": rep["wall_s"], "s_per_episode": rep["wall_s"] / max(1, len(job["seeds"])),
+            "step_ms_median": s.get("step_ms_median"), "step_ms_p95": s.get("step_ms_p95"),
+            "summary": s, "episodes": rep["episodes"],
+            **({"reused_from": rep["reused_from"]} if rep.get("reused_from") else {})}
+
+
+def save_partial(path: pathlib.Path, command: str, run_settings: dict, jobs: list, results: list) -> None:
+    """The cells finished so far as a report ``reuse=`` accepts (``settings`` and ``cells``), so
+    that a stopped run resumes where it left: ``reuse=<path>``. Written whole, then renamed."""
+    cells = [cell_record(j, r) for j, r in zip(jobs, results) if r is not None]
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps({"command": command, "partial": True, "engine": run_settings["engine"],
+                               "settings": run_settings, "cells": cells}, indent=1))
+    tmp.replace(path)
+
+
 def _command(overrides) -> str:
     return " ".join(["python eval/paper_tables.py", *(shlex.quote(str(o)) for o in overrides)])
 
@@ -260,6 +283,15 @@ def main(cfg: DictConfig) -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
     command = _command(HydraConfig.get().overrides.task)
 
+    partial = out_dir / "paper_tables.partial.json"
+    if todo:
+        log.warning("finished cells are saved to %s as they complete (reuse=%s resumes a stopped run)",
+                    partial, partial)
+
+    def finished(i: int, rep: dict) -> None:
+        results[i] = rep
+        save_partial(partial, command, run_settings, jobs, results)
+
     total = sum(len(jobs[i]["seeds"]) for i in todo)
     # engine=mjx: a chunk's episodes arrive together, so the rate is the average since the start
     bar = tqdm(total=total, desc="paper tables (compiling...)", unit="ep", disable=not raw["progress_bar"],
@@ -285,7 +317,7 @@ def main(cfg: DictConfig) -> dict:
     workers = 1 if engine == "mjx" else min(int(raw["workers"]), max(1, len(todo)))
     if todo and workers == 1 and engine == "irsim":
         for i in todo:
-            results[i] = run_cell(jobs[i], on_step, lambda ep, i=i: on_outcome(outcome(ep), i))
+            finished(i, run_cell(jobs[i], on_step, lambda ep, i=i: on_outcome(outcome(ep), i)))
     elif todo:
         ctx = multiprocessing.get_context("spawn")
         events = ctx.Queue()
@@ -307,6 +339,9 @@ def main(cfg: DictConfig) -> dict:
         with pool:
             pending = {i: pool.apply_async(_worker_cell, (i, jobs[i])) for i in todo}
             while True:
+                for i, p in pending.items():
+                    if results[i] is None and p.ready():
+                        finished(i, p.get())  # p.get() re-raises a worker's error
                 try:
                     kind, i, payload = events.get(timeout=0.5)
                 except queue_lib.Empty:
@@ -318,7 +353,8 @@ def main(cfg: DictConfig) -> dict:
                 else:
                     on_outcome(payload, i)
             for i, p in pending.items():
-                results[i] = p.get()  # re-raises a worker's error
+                if results[i] is None:
+                    finished(i, p.get())  # re-raises a worker's error
             while True:  # progress messages still in flight
                 try:
                     kind, i, payload = events.get(timeout=0.2)
@@ -328,15 +364,7 @@ def main(cfg: DictConfig) -> dict:
                     on_outcome(payload, i)
     bar.close()
 
-    cells = []
-    for job, rep in zip(jobs, results):
-        s = rep["summary"]
-        cells.append({**{k: job[k] for k in ("case", "variants", "controller", "overrides", "world", "route",
-                                              "planner", "seeds", "engine")},
-                      "wall_s": rep["wall_s"], "s_per_episode": rep["wall_s"] / max(1, len(job["seeds"])),
-                      "step_ms_median": s.get("step_ms_median"), "step_ms_p95": s.get("step_ms_p95"),
-                      "summary": s, "episodes": rep["episodes"],
-                      **({"reused_from": rep["reused_from"]} if rep.get("reused_from") else {})})
+    cells = [cell_record(job, rep) for job, rep in zip(jobs, results)]
 
     def episodes_of(case, variant):
         i = cell_of.get((case, variant))
@@ -390,6 +418,7 @@ def main(cfg: DictConfig) -> dict:
               "skipped": skipped, "tables": results_tables, "cells": cells,
               "versions": sim.versions(), "cpu": sim.cpu_name()}
     (out_dir / "paper_tables.json").write_text(json.dumps(report, indent=1))
+    partial.unlink(missing_ok=True)  # every cell is in the report now
     paper.results_figure(results_tables, title=f"paper tables, {len(seeds)} seeds per cell").savefig(
         out_dir / "paper_tables.png", dpi=110)
     print("\n".join(md))

@@ -299,6 +299,7 @@ def test_paper_tables_end_to_end(tmp_path):
     assert "### Table III" in md and report["command"] in md and "RDA Planner" in md
     assert report["command"].startswith("python eval/paper_tables.py episodes=1 max_steps=5")
     assert (out / "paper_tables.png").stat().st_size > 1000
+    assert not (out / "paper_tables.partial.json").exists()  # every cell is in the report
 
     # reuse= takes both cells from that report (nothing compiles or runs), and the tables agree
     again = tmp_path / "again"
@@ -336,3 +337,30 @@ def test_paper_tables_on_the_batch_engine(tmp_path):
     assert all(e["steps"] == 5 and "rvo_overflow_steps" in e for e in cell["episodes"])
     md = (out / "paper_tables.md").read_text()
     assert "Simulator: the MJX batch engine" in md and "2 slots" in md
+
+
+def test_finished_cells_are_saved_as_a_report_reuse_accepts(tmp_path):
+    """A stopped run resumes: the partial file holds the cells finished so far, keyed as
+    ``reuse=`` looks them up (the same world, route, planner config and run settings)."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("paper_tables", ROOT / "eval" / "paper_tables.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    run_settings = {"max_steps": 5, "arrive_threshold": 0.1, "log_level": "ERROR", "seeds": [0, 1],
+                    "robot": {"name": "diff"}, "engine": "mjx", "batch": 2, "chunk": 2}
+    jobs = [{"case": c, "variants": ["dwa"], "controller": "dwa", "overrides": {"dwa": []},
+             "world": f"configs/worlds/paper_{c}.yaml", "route": f"configs/worlds/routes/paper_{c}.yaml",
+             "planner": {"k": c}, "seeds": [0, 1], "engine": "mjx"} for c in ("case1", "case2")]
+    episodes = [{"seed": 0, "steps": 5}, {"seed": 1, "steps": 5}]
+    results = [{"summary": {"success": 0}, "episodes": episodes, "wall_s": 3.0}, None]  # the second unfinished
+    path = tmp_path / "paper_tables.partial.json"
+    mod.save_partial(path, "python eval/paper_tables.py", run_settings, jobs, results)
+    report = json.loads(path.read_text())
+    assert report["partial"] and [c["case"] for c in report["cells"]] == ["case1"]
+    assert not path.with_suffix(".tmp").exists()
+    cells = paper.reusable_cells([("p.json", report)])
+    key = paper.cell_key(jobs[0]["world"], jobs[0]["route"], "dwa", {"k": "case1"}, run_settings)
+    assert set(cells) == {key} and cells[key]["episodes"] == episodes and cells[key]["source"] == "p.json"
+    # another batch size is another cell in the batch engine
+    assert paper.cell_key(jobs[0]["world"], jobs[0]["route"], "dwa", {"k": "case1"},
+                          {**run_settings, "batch": 4}) not in cells
