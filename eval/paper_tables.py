@@ -130,14 +130,14 @@ def run_cell(job: dict, on_step=None, on_episode=None) -> dict:
                     on_episode(ep)
 
         report = _run_batch_module().run(
-            job["world"], route, job["controller"], job["planner"], job["robot"], job["seeds"],
+            job["world"], route, job["controller"], job["planner"], job["robot"], job.get("run_seeds", job["seeds"]),
             int(job["batch"]), int(job["settings"]["max_steps"]), float(job["settings"]["arrive_threshold"]),
             progress_bar=False, chunk=int(job["chunk"]), on_chunk=on_chunk)
         report["wall_s"] = time.perf_counter() - t0
         return report
     report = sim.run_episodes(
         job["world"], sim.ControllerSpec(job["controller"], job["planner"], job["robot"]),
-        job["seeds"], route, sim.EpisodeSettings(**job["settings"]),
+        job.get("run_seeds", job["seeds"]), route, sim.EpisodeSettings(**job["settings"]),
         on_episode=on_episode, on_step=on_step)
     report["wall_s"] = time.perf_counter() - t0
     return report
@@ -171,7 +171,24 @@ def cell_record(job: dict, rep: dict) -> dict:
             "wall_s": rep["wall_s"], "s_per_episode": rep["wall_s"] / max(1, len(job["seeds"])),
             "step_ms_median": s.get("step_ms_median"), "step_ms_p95": s.get("step_ms_p95"),
             "summary": s, "episodes": rep["episodes"],
-            **({"reused_from": rep["reused_from"]} if rep.get("reused_from") else {})}
+            **({"reused_from": rep["reused_from"], "reused_seeds": rep["reused_seeds"]}
+               if rep.get("reused_from") else {})}
+
+
+def merged_cell(job: dict, part: dict, rep: dict | None) -> dict:
+    """A cell's ``{episodes, summary, wall_s}`` from the episodes reused for it (``part``,
+    :func:`mfneupan_jax.sim.paper.reused_part`) and the run of the rest (``rep``; None: all
+    reused), in the order of ``job["seeds"]``."""
+    if not part["episodes"]:
+        return rep
+    new = {} if rep is None else {int(e["seed"]): e for e in rep["episodes"]}
+    episodes = [part["episodes"][s] if s in part["episodes"] else new[s] for s in map(int, job["seeds"])]
+    summary = sim.summarize(episodes)
+    timed = (rep or {}).get("summary") or part["summary"] or {}  # step times: the run's, else the source's
+    summary.update({k: timed.get(k) for k in ("step_ms_median", "step_ms_p95")})
+    return {"episodes": episodes, "summary": summary,
+            "wall_s": part["wall_s"] + (rep["wall_s"] if rep is not None else 0.0),
+            "reused_from": ", ".join(part["sources"]), "reused_seeds": sorted(part["episodes"])}
 
 
 def save_partial(path: pathlib.Path, command: str, run_settings: dict, jobs: list, results: list) -> None:
@@ -269,14 +286,18 @@ def main(cfg: DictConfig) -> dict:
     except ValueError as e:
         raise cli.UserError(f"reuse: {e}") from None
     results: list[dict] = [None] * len(jobs)
-    for i, j in enumerate(jobs):
-        hit = earlier.get(paper.cell_key(_project_relative(j["world"]), _project_relative(j["route"]),
-                                         j["controller"], j["planner"], run_settings))
-        if hit is not None:
-            results[i] = {**hit, "reused_from": hit["source"]}
+    reused = [paper.reused_part(earlier.get(paper.cell_key(
+        _project_relative(j["world"]), _project_relative(j["route"]), j["controller"], j["planner"],
+        run_settings)), j["seeds"]) for j in jobs]
+    for i, (j, part) in enumerate(zip(jobs, reused)):
+        j["run_seeds"] = part["missing"]  # the seeds no earlier report holds
+        if not part["missing"]:
+            results[i] = merged_cell(j, part, None)
     todo = [i for i in range(len(jobs)) if results[i] is None]
     if reuse:
-        log.warning("reusing %d of %d cells from %s", len(jobs) - len(todo), len(jobs), ", ".join(map(str, reuse)))
+        log.warning("reusing %d of %d episodes (%d of %d cells whole) from %s",
+                    sum(len(p["episodes"]) for p in reused), sum(len(j["seeds"]) for j in jobs),
+                    len(jobs) - len(todo), len(jobs), ", ".join(map(str, reuse)))
 
     out_dir = _abs(raw["out_dir"], cwd) if raw["out_dir"] else pathlib.Path(
         HydraConfig.get().runtime.output_dir)
@@ -289,10 +310,10 @@ def main(cfg: DictConfig) -> dict:
                     partial, partial)
 
     def finished(i: int, rep: dict) -> None:
-        results[i] = rep
+        results[i] = merged_cell(jobs[i], reused[i], rep)
         save_partial(partial, command, run_settings, jobs, results)
 
-    total = sum(len(jobs[i]["seeds"]) for i in todo)
+    total = sum(len(jobs[i]["run_seeds"]) for i in todo)
     # engine=mjx: a chunk's episodes arrive together, so the rate is the average since the start
     bar = tqdm(total=total, desc="paper tables (compiling...)", unit="ep", disable=not raw["progress_bar"],
                smoothing=0 if engine == "mjx" else 0.3)
@@ -397,8 +418,8 @@ def main(cfg: DictConfig) -> dict:
     where = (f"{workers} worker(s)" if engine == "irsim" else
              f"the MJX batch engine ({raw['batch']} slots over the host's devices)")
     n_reused = sum(1 for c in cells if c.get("reused_from"))
-    reused_note = (f" {n_reused} of the {len(cells)} cells were taken from earlier reports (`reuse=`); "
-                   "their wall times are those runs'." if n_reused else "")
+    reused_note = (f" {n_reused} of the {len(cells)} cells were taken whole or in part from earlier "
+                   "reports (`reuse=`); their wall times include those runs' share." if n_reused else "")
     md += ["### Run time", "", f"`{command}`: {run_time:.0f} s wall in all, {where}, "
            f"{sim.cpu_name() or 'unknown CPU'}.{reused_note}", "",
            "| case | planner(s) | episodes | steps | wall s | s per episode | planner step ms median "
@@ -407,7 +428,9 @@ def main(cfg: DictConfig) -> dict:
     for c in cells:
         ms = "-" if c["step_ms_median"] is None else f"{c['step_ms_median']:.2f}"
         first = c["episodes"][0].get("step_ms_first") if c["episodes"] else None
-        source = f" (from {c['reused_from']})" if c.get("reused_from") else ""
+        source = "" if not c.get("reused_from") else (
+            f" (from {c['reused_from']})" if len(c["reused_seeds"]) == len(c["seeds"])
+            else f" ({len(c['reused_seeds'])} of its seeds from {c['reused_from']})")
         md.append(f"| {c['case']} | {', '.join(c['variants'])}{source} | {len(c['seeds'])} "
                   f"| {sum(e['steps'] for e in c['episodes'])} | {c['wall_s']:.0f} | {c['s_per_episode']:.1f} "
                   f"| {ms} | {'-' if first is None else f'{first / 1e3:.1f}'} |")

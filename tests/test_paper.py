@@ -159,15 +159,16 @@ def test_check_tables_and_plan_cells():
 
 
 def test_cell_key_and_reusable_cells():
-    """A cell is reused only where everything that decides its episodes matches."""
+    """An episode is reused only where everything that decides it matches; seeds are looked up
+    one by one."""
     run = {"seeds": [0, 1], "max_steps": 50, "arrive_threshold": 0.1, "robot": {"length": 1.6},
            "engine": "mjx", "batch": 4, "chunk": 8, "confidence": 0.9, "log_level": "ERROR"}
     key = paper.cell_key("configs/worlds/w.yaml", None, "mfneupan", {"a": 1, "b": [1, 2]}, run)
-    # dict order, and settings that do not change episodes (confidence, log level), do not count
+    # dict order, the seeds, and settings that do not change episodes (confidence, log level), do not count
     assert key == paper.cell_key("configs/worlds/w.yaml", None, "mfneupan", {"b": [1, 2], "a": 1},
-                                 {**run, "confidence": 0.5, "log_level": "INFO"})
+                                 {**run, "seeds": [5], "confidence": 0.5, "log_level": "INFO"})
     for changed in [dict(world="other.yaml"), dict(route="r.yaml"), dict(controller="neupan_ref"),
-                    dict(planner={"a": 2, "b": [1, 2]}), dict(run={**run, "seeds": [0, 2]}),
+                    dict(planner={"a": 2, "b": [1, 2]}),
                     dict(run={**run, "batch": 16}), dict(run={**run, "chunk": 4}),
                     dict(run={**run, "max_steps": 60}), dict(run={**run, "robot": {"length": 2.0}}),
                     dict(run={**run, "engine": "irsim"}), dict(run={k: v for k, v in run.items() if k != "batch"})]:
@@ -187,10 +188,20 @@ def test_cell_key_and_reusable_cells():
     rel = lambda p: None if p is None else p.split("/x/", 1)[-1]  # noqa: E731
     found = paper.reusable_cells([("old.json", report)], rel)
     assert list(found) == [key]
-    assert found[key] == {"source": "old.json", "episodes": eps, "summary": {"n": 2}, "wall_s": 3.0}
-    # a cell reused once keeps naming the run that made it
-    report["cells"][0]["reused_from"] = "first.json"
-    assert paper.reusable_cells([("second.json", report)], rel)[key]["source"] == "first.json"
+    assert found[key] == {"episodes": {0: eps[0], 1: eps[1]}, "source": {0: "old.json", 1: "old.json"},
+                          "wall_s": {0: 1.5, 1: 1.5}, "summary": {"n": 2}}
+    # a cell of seeds 1-2 takes seed 1 and runs seed 2
+    part = paper.reused_part(found[key], [1, 2])
+    assert part == {"episodes": {1: eps[1]}, "missing": [2], "sources": ["old.json"], "wall_s": 1.5,
+                    "summary": {"n": 2}}
+    assert paper.reused_part(None, [1, 2])["missing"] == [1, 2]
+    # a later report's episode wins; a cell that reused seed 0 keeps naming the run that made it
+    later = {**report, "cells": [{**report["cells"][0], "episodes": [{"seed": 0, "result": "collision"},
+                                                                     {"seed": 3, "result": "success"}],
+                                  "reused_from": "first.json", "reused_seeds": [0]}]}
+    both = paper.reusable_cells([("old.json", report), ("second.json", later)], rel)[key]
+    assert both["episodes"][0]["result"] == "collision" and sorted(both["episodes"]) == [0, 1, 3]
+    assert both["source"] == {0: "first.json", 1: "old.json", 3: "second.json"}
     with pytest.raises(ValueError, match="not a paper_tables.json report"):
         paper.reusable_cells([("runs.json", {"episodes": []})])
 
@@ -311,14 +322,16 @@ def test_paper_tables_end_to_end(tmp_path):
     assert [c["reused_from"] for c in second["cells"]] == [str(out / "paper_tables.json")] * 2
     assert [c["episodes"] for c in second["cells"]] == [c["episodes"] for c in report["cells"]]
     assert second["tables"] == report["tables"]
-    assert "taken from earlier reports" in (again / "paper_tables.md").read_text()
-    # a different seed range is a different cell: not reused
-    res = _run("episodes=1", "seed_start=1", "max_steps=5", "~tables.I", "~tables.II", "tables.III.cases=[case1]",
+    assert "taken whole or in part from earlier reports" in (again / "paper_tables.md").read_text()
+    # two seeds: seed 0 from that report, seed 1 run
+    res = _run("episodes=2", "max_steps=5", "~tables.I", "~tables.II", "tables.III.cases=[case1]",
                "tables.III.columns=[{variant:dwa,paper:DWA}]",
                f"reuse={out / 'paper_tables.json'}", f"out_dir={tmp_path / 'other'}", cwd=tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
     (cell,) = json.loads((tmp_path / "other" / "paper_tables.json").read_text())["cells"]
-    assert "reused_from" not in cell and cell["seeds"] == [1]
+    assert cell["seeds"] == [0, 1] and cell["reused_seeds"] == [0] and [e["seed"] for e in cell["episodes"]] == [0, 1]
+    assert cell["episodes"][0] == report["cells"][0]["episodes"][0] and cell["summary"]["episodes"] == 2
+    assert "1 of its seeds from" in (tmp_path / "other" / "paper_tables.md").read_text()
 
 
 @pytest.mark.slow  # compiles DWA's batched episode
@@ -360,7 +373,8 @@ def test_finished_cells_are_saved_as_a_report_reuse_accepts(tmp_path):
     assert not path.with_suffix(".tmp").exists()
     cells = paper.reusable_cells([("p.json", report)])
     key = paper.cell_key(jobs[0]["world"], jobs[0]["route"], "dwa", {"k": "case1"}, run_settings)
-    assert set(cells) == {key} and cells[key]["episodes"] == episodes and cells[key]["source"] == "p.json"
+    assert set(cells) == {key} and cells[key]["episodes"] == {0: episodes[0], 1: episodes[1]}
+    assert cells[key]["source"] == {0: "p.json", 1: "p.json"}
     # another batch size is another cell in the batch engine
     assert paper.cell_key(jobs[0]["world"], jobs[0]["route"], "dwa", {"k": "case1"},
                           {**run_settings, "batch": 4}) not in cells

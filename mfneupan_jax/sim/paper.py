@@ -164,12 +164,14 @@ def plan_cells(tables: Sequence[Mapping[str, Any]],
 
 # What decides a cell's episodes besides its (world, route, controller, planner config): the run's
 # settings a report records under ``settings`` (engine=mjx: its batch and chunk too, kept strict).
-RUN_KEYS = ("seeds", "max_steps", "arrive_threshold", "robot", "engine", "batch", "chunk")
+# The seeds are not in it: an episode depends on its own seed only, so a cell's seeds are looked up
+# one by one (a 200-seed cell takes seeds 0-99 from a 100-seed report and runs the rest).
+RUN_KEYS = ("max_steps", "arrive_threshold", "robot", "engine", "batch", "chunk")
 
 
 def cell_key(world: str, route: str | None, controller: str, planner: Mapping[str, Any],
              run: Mapping[str, Any]) -> str:
-    """A canonical key for one cell's episodes: equal keys, the same episodes (same code).
+    """A canonical key for one cell's settings: equal keys, the same episode for every seed (same code).
 
     Args:
       world, route: the world and route files as the caller names them (relative to the project
@@ -187,12 +189,15 @@ def cell_key(world: str, route: str | None, controller: str, planner: Mapping[st
 
 def reusable_cells(reports: Sequence[tuple[str, Mapping[str, Any]]],
                    rel: Callable[[str | None], str | None] = lambda p: p) -> dict[str, dict[str, Any]]:
-    """The cells of earlier ``paper_tables.json`` reports by :func:`cell_key` (a later report's
-    cell wins a tie), each ``{"source", "episodes", "summary", "wall_s"}``.
+    """The episodes of earlier ``paper_tables.json`` reports by :func:`cell_key` and seed (a later
+    report's episode wins a tie): per key ``{"episodes": {seed: episode}, "source": {seed: name},
+    "wall_s": {seed: the cell's wall time per episode}, "summary": the last cell's summary}``.
 
     Args:
       reports: ``(name, report)`` pairs: ``name`` is where the report came from (kept as the
-        cell's ``source``), ``report`` the parsed JSON (``settings`` and ``cells``).
+        episodes' ``source``, unless the cell took them from an earlier one: ``reused_from`` and
+        ``reused_seeds``, all its seeds where ``reused_seeds`` is absent), ``report``
+        the parsed JSON (``settings`` and ``cells``).
       rel: maps a cell's recorded world/route path to the form :func:`cell_key` is given.
 
     Raises:
@@ -204,12 +209,32 @@ def reusable_cells(reports: Sequence[tuple[str, Mapping[str, Any]]],
             raise ValueError(f"{name}: not a paper_tables.json report (no settings or cells)")
         settings = dict(report["settings"])
         for cell in report["cells"]:
-            run = {**settings, "seeds": cell.get("seeds", settings.get("seeds")),
-                   "engine": cell.get("engine", report.get("engine", "irsim"))}
+            run = {**settings, "engine": cell.get("engine", report.get("engine", "irsim"))}
             key = cell_key(rel(cell["world"]), rel(cell.get("route")), cell["controller"], cell["planner"], run)
-            out[key] = {"source": cell.get("reused_from") or name, "episodes": cell["episodes"],
-                        "summary": cell["summary"], "wall_s": cell["wall_s"]}
+            got = out.setdefault(key, {"episodes": {}, "source": {}, "wall_s": {}, "summary": None})
+            per_ep = float(cell["wall_s"]) / max(1, len(cell["episodes"]))
+            # a cell that took some seeds from an earlier report names it (``reused_from``) and them
+            from_earlier = set(map(int, cell.get("reused_seeds") or [ep["seed"] for ep in cell["episodes"]]))
+            for ep in cell["episodes"]:
+                seed = int(ep["seed"])
+                got["episodes"][seed] = ep
+                got["source"][seed] = (cell.get("reused_from") if cell.get("reused_from") and seed in from_earlier
+                                       else name)
+                got["wall_s"][seed] = per_ep
+            got["summary"] = cell["summary"]
     return out
+
+
+def reused_part(hit: Mapping[str, Any] | None, seeds: Sequence[int]) -> dict[str, Any]:
+    """What :func:`reusable_cells`' entry ``hit`` holds of a cell's ``seeds``: ``{"episodes":
+    {seed: episode}, "missing": [seeds still to run, in order], "sources": [names, in the order
+    first used], "wall_s": the reused episodes' share of their runs' wall time, "summary": the
+    source cell's summary (for its step times)}``."""
+    have = {} if hit is None else {int(s): hit["episodes"][int(s)] for s in seeds if int(s) in hit["episodes"]}
+    sources = list(dict.fromkeys(hit["source"][s] for s in have)) if have else []
+    return {"episodes": have, "missing": [int(s) for s in seeds if int(s) not in have], "sources": sources,
+            "wall_s": float(sum(hit["wall_s"][s] for s in have)) if have else 0.0,
+            "summary": hit["summary"] if have else None}
 
 
 def bootstrap_mean_interval(values: Sequence[float], confidence: float = 0.95, n_boot: int = 2000,
