@@ -383,6 +383,10 @@ def main(cfg: DictConfig) -> dict:
                     break
                 if kind == "episode":
                     on_outcome(payload, i)
+            pool.close()  # let the workers exit on their own (terminate would leave the queue's lock held)
+            pool.join()
+        events.close()
+        events.join_thread()
     bar.close()
 
     cells = [cell_record(job, rep) for job, rep in zip(jobs, results)]
