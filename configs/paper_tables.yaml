@@ -22,9 +22,10 @@ chunk: 128             # engine=mjx: episodes per compiled call
 confidence: 0.95       # Wilson and bootstrap intervals
 n_boot: 2000           # bootstrap resamples (seeded: deterministic)
 out_dir: null          # default: the hydra run directory
-reuse: []              # earlier paper_tables.json files: a cell with the same world, route, planner config,
-                       # seeds and run settings (engine, batch, chunk, max_steps, ...) is taken from them
-                       # instead of rerun (same code assumed; the report names each cell's source)
+reuse: []              # earlier paper_tables.json files (or a stopped run's paper_tables.partial.json): the
+                       # episodes of a cell with the same world, route, planner config and run settings
+                       # (engine, batch, chunk, max_steps, ...) are taken from them seed by seed, and only
+                       # the other seeds run (same code assumed; the report names each cell's sources)
 progress_bar: true
 log_level: ERROR       # IR-SIM's own logger
 
