@@ -267,13 +267,19 @@ def _run(*args, cwd):
                           capture_output=True, text=True, cwd=cwd, check=False)
 
 
-def test_unavailable_reads_the_controller_a_preset_names():
-    """A preset that extends another and names its controller (the tuner's presets) runs as
-    that controller; an unregistered one is left out with the reason."""
+def _paper_tables_module():
+    """eval/paper_tables.py as a module (its helpers, without running it)."""
     import importlib.util
     spec = importlib.util.spec_from_file_location("paper_tables", ROOT / "eval" / "paper_tables.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
+    return mod
+
+
+def test_unavailable_reads_the_controller_a_preset_names():
+    """A preset that extends another and names its controller (the tuner's presets) runs as
+    that controller; an unregistered one is left out with the reason."""
+    mod = _paper_tables_module()
     assert mod.unavailable("no_such_preset") == "no configs/planner/no_such_preset.yaml"
     assert mod.unavailable("mfneupan") is None
     assert mod.unavailable("mfneupan", {"controller": "mfneupan"}) is None
@@ -355,10 +361,7 @@ def test_paper_tables_on_the_batch_engine(tmp_path):
 def test_finished_cells_are_saved_as_a_report_reuse_accepts(tmp_path):
     """A stopped run resumes: the partial file holds the cells finished so far, keyed as
     ``reuse=`` looks them up (the same world, route, planner config and run settings)."""
-    import importlib.util
-    spec = importlib.util.spec_from_file_location("paper_tables", ROOT / "eval" / "paper_tables.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = _paper_tables_module()
     run_settings = {"max_steps": 5, "arrive_threshold": 0.1, "log_level": "ERROR", "seeds": [0, 1],
                     "robot": {"name": "diff"}, "engine": "mjx", "batch": 2, "chunk": 2}
     jobs = [{"case": c, "variants": ["dwa"], "controller": "dwa", "overrides": {"dwa": []},

@@ -213,13 +213,13 @@ def reusable_cells(reports: Sequence[tuple[str, Mapping[str, Any]]],
             key = cell_key(rel(cell["world"]), rel(cell.get("route")), cell["controller"], cell["planner"], run)
             got = out.setdefault(key, {"episodes": {}, "source": {}, "wall_s": {}, "summary": None})
             per_ep = float(cell["wall_s"]) / max(1, len(cell["episodes"]))
-            # a cell that took some seeds from an earlier report names it (``reused_from``) and them
-            from_earlier = set(map(int, cell.get("reused_seeds") or [ep["seed"] for ep in cell["episodes"]]))
+            # a cell that took seeds from an earlier report names it (``reused_from``) and them
+            earlier = (set(map(int, cell.get("reused_seeds") or [ep["seed"] for ep in cell["episodes"]]))
+                       if cell.get("reused_from") else set())
             for ep in cell["episodes"]:
                 seed = int(ep["seed"])
                 got["episodes"][seed] = ep
-                got["source"][seed] = (cell.get("reused_from") if cell.get("reused_from") and seed in from_earlier
-                                       else name)
+                got["source"][seed] = cell["reused_from"] if seed in earlier else name
                 got["wall_s"][seed] = per_ep
             got["summary"] = cell["summary"]
     return out
