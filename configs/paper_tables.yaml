@@ -39,6 +39,9 @@ variants:
   mfneupan_none: {planner: mfneupan, overrides: [prediction=none]}
   mfneupan_cv: {planner: mfneupan, overrides: [prediction=constant_velocity]}
   mfneupan_gmm: {planner: mfneupan, overrides: [prediction=gmm]}
+  mfneupan_gmm_real: {planner: mfneupan, overrides: [prediction=gmm_real]}          # the paper's real-world preset
+  mfneupan_gmm_ti: {planner: mfneupan, overrides: [prediction=gmm, planner.multiframe.mode=time_indexed]}
+  mfneupan_eta0: {planner: mfneupan, overrides: [planner.multiframe.weight_beta=0]}  # no eta_j velocity weights
   dwa: {planner: dwa, overrides: []}
 
 # Tables: suite case names, and per column a variant and the paper's column it stands beside

@@ -286,6 +286,26 @@ def test_unavailable_reads_the_controller_a_preset_names():
     assert mod.unavailable("mfneupan", {"controller": "nope"}) == "no controller registered as 'nope'"
 
 
+def test_every_configured_variant_composes_to_its_own_planner():
+    """configs/paper_tables.yaml's variants compose (run_irsim.py's composition), each to a
+    different planner config, and their overrides take effect."""
+    import hydra
+    mod = _paper_tables_module()
+    variants = yaml.safe_load((ROOT / "configs" / "paper_tables.yaml").read_text())["variants"]
+    with hydra.initialize_config_dir(config_dir=str(ROOT / "configs"), version_base=None):
+        composed = {v: mod.planner_config(s["planner"], list(s.get("overrides") or []))
+                    for v, s in variants.items()}
+    keys = {v: json.dumps(c, sort_keys=True) for v, c in composed.items()}
+    same = [(a, b) for a, b in itertools.combinations(keys, 2) if keys[a] == keys[b]]
+    # (the default is no prediction: mfneupan and mfneupan_none are the same planner, one cell)
+    assert same == [("mfneupan", "mfneupan_none")]
+    mf = composed["mfneupan"]
+    assert composed["mfneupan_gmm_ti"]["multiframe"]["mode"] == "time_indexed" != mf["multiframe"]["mode"]
+    assert composed["mfneupan_eta0"]["multiframe"]["weight_beta"] == 0 < mf["multiframe"]["weight_beta"]
+    real = yaml.safe_load((ROOT / "configs" / "prediction" / "gmm_real.yaml").read_text())
+    assert composed["mfneupan_gmm_real"]["prediction"]["means"] == real["means"]
+
+
 @pytest.mark.parametrize("args, key", [(["workers=-2"], "workers=-2"), (["engine=gazebo"], "engine="),
                                        (["reuse=no_such_report.json"], "reuse=no_such_report.json")])
 def test_bad_values_fail_with_one_line(tmp_path, args, key):
