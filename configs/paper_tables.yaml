@@ -45,8 +45,9 @@ variants:
   dwa: {planner: dwa, overrides: []}
 
 # Tables: suite case names, and per column a variant and the paper's column it stands beside
-# (mfneupan_jax.sim.paper.PAPER_TABLES; null: none). The paper lists cases 1-2 only in Tables II
-# and III; here every table runs on all four cases.
+# (mfneupan_jax.sim.paper.PAPER_TABLES; null: none); optional compare: all (paired comparisons of
+# every two columns, the default) or first (each column against the first). The paper lists cases
+# 1-2 only in Tables II and III; here every table runs on all four cases.
 tables:
   I:
     title: single frame (NeuPAN) vs multi-frame (MfNeuPAN)
@@ -55,6 +56,7 @@ tables:
       - {variant: neupan_ref, paper: NeuPAN}
       - {variant: mfneupan, paper: MfNeuPAN}
     left_out: []
+    compare: all
   II:
     title: prediction methods (MfNeuPAN)
     cases: [case1, case2, case3, case4]
@@ -63,6 +65,7 @@ tables:
       - {variant: mfneupan_cv, paper: Constant Velocity Model}
       - {variant: mfneupan_gmm, paper: GMM Model}
     left_out: []
+    compare: all
   III:
     title: other local planners
     cases: [case1, case2, case3, case4]
@@ -71,3 +74,4 @@ tables:
       - {variant: neupan_ref, paper: NeuPAN}
       - {variant: mfneupan, paper: MfNeuPAN}
     left_out: [RDA Planner]   # no RDA planner in this project
+    compare: all

@@ -143,7 +143,9 @@ def test_check_tables_and_plan_cells():
                        ({"I": {"cases": ["case1"], "columns": [{"variant": "teb"}]}}, "unknown variant 'teb'"),
                        ({"I": {"cases": ["case1"], "columns": [{"variant": "mf", "paper": "GMM Model"}]}},
                         "no column 'GMM Model'"),
-                       ({"I": {"cases": ["case1"], "columns": []}}, "non-empty columns")]:
+                       ({"I": {"cases": ["case1"], "columns": []}}, "non-empty columns"),
+                       ({"I": {"cases": ["case1"], "columns": [{"variant": "mf"}], "compare": "pairs"}},
+                        "compare: 'pairs' is not one of")]:
         with pytest.raises(ValueError, match=match):
             paper.check_tables(bad, {"case1"}, {"mf"})
 
@@ -239,6 +241,20 @@ def test_table_result_and_markdown():
     assert row.startswith("| case1 | a | b | 3 / 3 | 1 / 1 | 1 | -2.0% (")
     assert row.endswith(", 2 |")
     assert lines[-1] == "a note"
+
+
+def test_compare_first_pairs_each_column_with_the_first():
+    spec = {"name": "II", "cases": ["case1"], "compare": "first",
+            "columns": [{"variant": v} for v in ("a", "b", "a2")]}
+    cells = {("case1", "a"): EPS_A, ("case1", "b"): EPS_B, ("case1", "a2"): EPS_A}
+    r = paper.table_result(spec, lambda case, v: cells.get((case, v)))
+    assert [(c["variant_a"], c["variant_b"]) for c in r["comparisons"]] == [("a", "b"), ("a", "a2")]
+    assert r["comparisons"][1]["success_p_value"] == 1.0 and r["comparisons"][1]["path"]["ratio"] == 0.0
+    # all pairs by default; none against a first column that did not run
+    assert len(paper.table_result({**spec, "compare": "all"}, lambda case, v: cells.get((case, v)))
+               ["comparisons"]) == 3
+    del cells[("case1", "a")]
+    assert paper.table_result(spec, lambda case, v: cells.get((case, v)))["comparisons"] == []
 
 
 def test_left_out_columns_and_figure(tmp_path):

@@ -36,6 +36,7 @@ from mfneupan_jax.sim.stats import compare_episodes, outcome, wilson_interval
 __all__ = [
     "ROUTE_OPTIMUM_M",
     "FAIL",
+    "COMPARE",
     "PAPER_TABLES",
     "paper_value",
     "check_tables",
@@ -52,6 +53,7 @@ __all__ = [
 
 ROUTE_OPTIMUM_M = 97.5  # the paper: "The optimal path length achieved is 97.5 meters."
 FAIL = "Fail"           # the paper's entry where a planner did not reach the goal
+COMPARE = ("all", "first")  # a table's paired comparisons: every pair of columns, or each against the first
 
 # The paper's path lengths in metres, {table: {column header: {test case: value}}}, copied from
 # MfNeuPAN Sec. IV-A: Table I (single-frame NeuPAN vs multi-frame MfNeuPAN, cases 1-4), Table II
@@ -121,6 +123,8 @@ def check_tables(tables: Mapping[str, Mapping[str, Any]], cases: Collection[str]
         for c in spec.get("left_out") or []:
             if c not in PAPER_TABLES[name]:
                 raise ValueError(f"tables.{name}.left_out: the paper's Table {name} has no column {c!r}")
+        if spec.get("compare", "all") not in COMPARE:
+            raise ValueError(f"tables.{name}.compare: {spec['compare']!r} is not one of {list(COMPARE)}")
         out.append({**spec, "name": name})
     return out
 
@@ -289,7 +293,9 @@ def table_result(spec: Mapping[str, Any], episodes_of: Callable[[str, str], Sequ
     Args:
       spec: ``name`` (a key of :data:`PAPER_TABLES`), ``title``, ``cases`` (case names),
         ``columns`` (``[{"variant": name, "paper": column header or None}]``), optional
-        ``left_out`` (paper columns not run, e.g. ``["RDA Planner"]``).
+        ``left_out`` (paper columns not run, e.g. ``["RDA Planner"]``) and ``compare``
+        (``"all"``, the default: every pair of columns that ran; ``"first"``: each column
+        against the first, none when the first did not run).
       episodes_of: ``(case, variant) -> episodes``, or ``None`` for a cell that was not run
         (a planner that is not available); its row has ``stats: None``.
       paper_case: case name -> the paper's test case number (missing: the paper has none).
@@ -314,7 +320,9 @@ def table_result(spec: Mapping[str, Any], episodes_of: Callable[[str, str], Sequ
             })
             if eps is not None:
                 ran.append((col["variant"], eps))
-        for (va, ea), (vb, eb) in itertools.combinations(ran, 2):
+        pairs = (itertools.combinations(ran, 2) if spec.get("compare", "all") == "all"
+                 else [(ran[0], r) for r in ran[1:] if ran[0][0] == spec["columns"][0]["variant"]])
+        for (va, ea), (vb, eb) in pairs:
             r = compare_episodes(ea, eb, confidence, n_boot, seed)
             r.pop("per_seed")
             comparisons.append({"case": case, "variant_a": va, "variant_b": vb, **r})
