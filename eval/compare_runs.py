@@ -5,7 +5,8 @@
         planner_a=neupan planner_b=mfneupan out=results/compare.json
     python eval/compare_runs.py a=results/irsim.json b=results/mjx.json paired=false
 
-``a`` and ``b`` are ``eval/run_irsim.py`` JSONs (one world), ``eval/run_suite.py`` JSONs or the
+``a`` and ``b`` are ``eval/run_irsim.py`` / ``eval/run_batch.py`` JSONs (one world), ``eval/run_suite.py``
+or ``eval/paper_tables.py`` JSONs (``planner_a`` / ``planner_b`` name the table variant) or the
 reference's per-seed file ``../shared/anchors/neupan_irsim_seeds.json`` (cells matched by world; ``planner_a`` / ``planner_b`` pick the planner where a suite file holds
 several). For each world it prints success / collision / timeout with Wilson intervals, the
 seeds on which the two runs disagree with the exact McNemar p-value, and the ratio of total path
@@ -13,6 +14,11 @@ lengths on the seeds both complete with a bootstrap interval (``mfneupan_jax.sim
 the comparison as JSON, the per-seed outcomes and paths as CSV, a Markdown table (one row per
 world; the docs' tables are these files) and, per world, a PNG (outcomes per seed, path of b
 against a).
+
+``split_by=FIELD`` (a numeric per-episode field of b, e.g. ``stall_break_steps``) repeats the paired
+comparison on the seeds where b's FIELD is 0 and where it is above 0 (rows ``world (FIELD = 0)``
+and ``world (FIELD > 0)`` in the JSON's ``splits`` and the Markdown table): where a difference
+comes from. The split conditions on b's episode, so it describes, it does not test.
 
 ``paired=false`` compares the runs as samples instead (an IR-SIM run against an
 ``eval/run_batch.py`` MJX run: the same seed draws a different scene in each): every episode of
@@ -79,6 +85,19 @@ def _runs(data: dict, path: pathlib.Path, planner: str | None) -> dict[str, list
         for c in data["cells"]:
             out.setdefault(str(c["world"]), []).append(c)
         return out
+    if "cells" in data and data["cells"] and "variants" in data["cells"][0]:
+        # eval/paper_tables.py: one cell per (case, run), named by the table variants it serves
+        out = {}
+        for c in data["cells"]:
+            if planner is None or planner in c["variants"]:
+                w = world_tag(str(c["world"]))
+                if w in out:
+                    raise ValueError(f"{path}: {w!r} has cells of several variants; choose one with "
+                                     f"planner_a / planner_b ({_variants(data)})")
+                out[w] = c["episodes"]
+        if not out:
+            raise ValueError(f"{path}: no cell for variant {planner!r}; variants here: {_variants(data)}")
+        return out
     if "cells" in data:
         cells = [c for c in data["cells"] if planner is None or c["planner"] == planner]
         if not cells:
@@ -95,6 +114,10 @@ def _runs(data: dict, path: pathlib.Path, planner: str | None) -> dict[str, list
         # the world's name as run_irsim.py reports it
         return {world_tag(str((data.get("settings") or {}).get("world", path.stem))): data["episodes"]}
     raise ValueError(f"{path}: not a run_irsim.py or run_suite.py results file (no 'episodes' or 'cells')")
+
+
+def _variants(data: dict) -> list[str]:
+    return sorted({v for c in data["cells"] for v in c["variants"]})
 
 
 def _rate(c: dict, key: str) -> str:
@@ -146,6 +169,30 @@ def format_unpaired(world: str, name_a: str, name_b: str, r: dict) -> str:
     return "\n".join(lines)
 
 
+def split_by_field(a: list, b: list, field: str) -> dict[str, tuple[list, list]]:
+    """The seeds shared by ``a`` and ``b`` in two groups by b's numeric ``field``: ``{"= 0": (a
+    episodes, b episodes), "> 0": (...)}``, an empty group left out.
+
+    Raises:
+      ValueError: an episode of b without ``field``, or a value that is not a number.
+    """
+    seeds_a = {int(e["seed"]): e for e in a}
+    groups: dict[str, tuple[list, list]] = {"= 0": ([], []), "> 0": ([], [])}
+    for e in b:
+        if field not in e:
+            have = sorted(k for k, v in e.items() if isinstance(v, (int, float)) and not isinstance(v, bool))
+            raise ValueError(f"split_by={field!r}: b's episodes have no such field; numeric fields: {have}")
+        v = e[field]
+        if not isinstance(v, (int, float)) or isinstance(v, bool):
+            raise ValueError(f"split_by={field!r}: seed {e['seed']} has {v!r}, not a number")
+        s = int(e["seed"])
+        if s in seeds_a:
+            g = groups["> 0" if v > 0 else "= 0"]
+            g[0].append(seeds_a[s])
+            g[1].append(e)
+    return {k: g for k, g in groups.items() if g[1]}
+
+
 def _unpaired(raw, pa, pb, runs_a, runs_b, worlds) -> dict:
     res, blocks = {}, []
     for w in worlds:
@@ -180,16 +227,28 @@ def main(cfg: DictConfig) -> dict:
                              n_boot=int(raw["bootstrap"]), seed=int(raw["seed"]))
         res[w] = r
         blocks.append(format_comparison(w, f"a={pa.name}", f"b={pb.name}", r))
+    splits = {}
+    if raw.get("split_by"):
+        field = str(raw["split_by"])
+        for w in worlds:
+            for k, (ea, eb) in split_by_field(runs_a[w], runs_b[w], field).items():
+                name = f"{w} ({field} {k})"
+                splits[name] = compare_episodes(ea, eb, confidence=float(raw["confidence"]),
+                                                n_boot=int(raw["bootstrap"]), seed=int(raw["seed"]))
+                blocks.append(format_comparison(name, f"a={pa.name}", f"b={pb.name}", splits[name]))
     out = _abs(raw["out"]) if raw["out"] else pathlib.Path(HydraConfig.get().runtime.output_dir) / "compare.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"a": str(pa), "b": str(pb), "worlds": res}, indent=1))
+    doc = {"a": str(pa), "b": str(pb), "worlds": res}
+    if splits:
+        doc["split_by"], doc["splits"] = str(raw["split_by"]), splits
+    out.write_text(json.dumps(doc, indent=1))
     with open(out.with_suffix(".csv"), "w", newline="") as f:
         wr = csv.writer(f)
         wr.writerow(["world", "seed", "outcome_a", "outcome_b", "path_m_a", "path_m_b"])
         for w, r in res.items():
             wr.writerows([w, *row] for row in r["per_seed"])
     names = (raw.get("name_a") or pa.stem, raw.get("name_b") or pb.stem)
-    out.with_suffix(".md").write_text(comparison_markdown(res, *names))
+    out.with_suffix(".md").write_text(comparison_markdown({**res, **splits}, *names))
     written = [out, out.with_suffix(".csv"), out.with_suffix(".md")]
     if raw["plot"]:
         from mfneupan_jax.plots import comparison_figure  # noqa: PLC0415

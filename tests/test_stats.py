@@ -135,6 +135,54 @@ def test_compare_runs_loads_suite_cells_and_rejects_other_files(tmp_path):
     assert list(mod.load_runs(run, None)) == ["corridor"]
 
 
+def test_compare_runs_loads_paper_table_cells_by_variant(tmp_path):
+    """An eval/paper_tables.py JSON: its cells are picked by variant and named by the world file."""
+    spec = importlib.util.spec_from_file_location("compare_runs", ROOT / "eval" / "compare_runs.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    cells = [{"case": f"case{k}", "world": f"/r/configs/worlds/paper_case{k}.yaml", "variants": v,
+              "planner": {"name": v[0]}, "episodes": [_ep(k, "S", float(k))]}
+             for k in (1, 4) for v in (["neupan_ref"], ["mfneupan", "mfneupan_none"])]
+    f = tmp_path / "paper_tables.json"
+    f.write_text(json.dumps({"cells": cells}))
+    runs = mod.load_runs(f, "mfneupan_none")
+    assert sorted(runs) == ["paper_case1", "paper_case4"] and runs["paper_case4"][0]["seed"] == 4
+    with pytest.raises(ValueError, match="several variants"):
+        mod.load_runs(f, None)
+    with pytest.raises(ValueError, match=r"variants here: \['mfneupan', 'mfneupan_none', 'neupan_ref'\]"):
+        mod.load_runs(f, "dwa")
+
+
+def test_compare_runs_split_by_a_field_of_b(tmp_path):
+    """split_by=FIELD compares again on the seeds where b's FIELD is 0 and where it is above 0."""
+    a = _run_json(tmp_path / "a.json", [_ep(s, "S", 10.0) for s in range(6)])
+    b_eps = [{**_ep(s, "S" if s != 5 else "C", 10.0 if s < 3 else 12.0), "breaks": 0 if s < 3 else s}
+             for s in range(6)]
+    b = _run_json(tmp_path / "b.json", b_eps)
+    spec = importlib.util.spec_from_file_location("compare_runs", ROOT / "eval" / "compare_runs.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    groups = mod.split_by_field(json.loads(a.read_text())["episodes"], b_eps, "breaks")
+    assert [e["seed"] for e in groups["= 0"][1]] == [0, 1, 2]
+    assert [e["seed"] for e in groups["> 0"][0]] == [3, 4, 5]
+    with pytest.raises(ValueError, match="no such field"):
+        mod.split_by_field(b_eps, b_eps, "nope")
+    out = tmp_path / "cmp.json"
+    res = subprocess.run(
+        [sys.executable, str(ROOT / "eval" / "compare_runs.py"), f"a={a}", f"b={b}", f"out={out}",
+         "split_by=breaks", "bootstrap=100", "plot=false", f"hydra.run.dir={tmp_path / 'hydra'}"],
+        capture_output=True, text=True, cwd=tmp_path,
+    )
+    assert res.returncode == 0, res.stderr[-2000:]
+    doc = json.loads(out.read_text())
+    zero, pos = doc["splits"]["dyna_obs (breaks = 0)"], doc["splits"]["dyna_obs (breaks > 0)"]
+    assert zero["path"]["ratio"] == pytest.approx(0.0) and zero["b"]["success"] == 3
+    assert pos["path"]["ratio"] == pytest.approx(0.2) and pos["b"]["collision"] == 1
+    assert doc["worlds"]["dyna_obs"]["path"]["ratio"] == pytest.approx((30 + 24) / 50 - 1)
+    md = (tmp_path / "cmp.md").read_text()
+    assert "| dyna_obs (breaks > 0) | 3 |" in md
+
+
 def test_comparison_markdown_row():
     from mfneupan_jax.sim.stats import comparison_markdown
 
