@@ -21,6 +21,8 @@ arrive_threshold: 0.1  # success radius around the route end (m), the reference'
 out: null              # JSON path; default <hydra run dir>/irsim_<world>_<planner>.json (+ .csv)
 save_gif: false        # off-screen rendering, one GIF per episode next to the JSON
 record_trajectory: false  # poses, route and start obstacles per episode in the JSON
+trace_radius: 0.0      # m; > 0: a per-step trace per episode in the JSON (pose, command, stall counter, guard
+                       # and break flags, every obstacle within this radius: true centre, velocity, bearing)
 plot: true             # PNG next to the JSON: robot paths and path length per seed, by outcome
 controller: null       # registry name; null = the planner group choice (neupan, neupan_gtvel, ...)
 progress_bar: true

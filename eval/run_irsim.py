@@ -77,6 +77,7 @@ def main(cfg: DictConfig) -> dict:
         record_trajectory=bool(raw["record_trajectory"]) or bool(raw["plot"]),
         log_level=str(raw["log_level"]),
         repair_phantom_returns=bool(raw["repair_phantom_returns"]),
+        trace_radius=float(raw["trace_radius"]),
     )
     seeds = list(range(int(raw["seed_start"]), int(raw["seed_start"]) + int(raw["episodes"])))
 

@@ -317,6 +317,32 @@ def test_recorded_trajectory_route_and_obstacles_and_their_figure(tmp_path):
     assert (tmp_path / "w.png").stat().st_size > 1000
 
 
+def test_trace_logs_each_step_the_command_flags_and_the_obstacles_near(tmp_path):
+    """trace_radius > 0: one row per step with the pose the controller saw, its command, the
+    policy flags it reports and the obstacles whose centre is within the radius (true state)."""
+    world = tmp_path / "wall.yaml"
+    world.write_text(WALL_WORLD)
+    route = ie.Route(np.array([[12.0, 2.0, 0.0]]), "line")
+    ctrl = PurePursuit(speed=3.0, lookahead=0.5)
+    ep = ie.run_episode(world, ctrl, 0, route,
+                        ie.EpisodeSettings(max_steps=200, record_trajectory=True, trace_radius=100.0))
+    tr = ep["trace"]
+    assert len(tr) == ep["steps"] == len(ctrl.calls)
+    np.testing.assert_allclose([r["pose"] for r in tr], np.asarray(ep["trajectory"])[:-1], atol=1e-4)
+    assert [r["t"] for r in tr[:3]] == [0, 1, 2] and all(r["stopped"] is False for r in tr)
+    assert "stall" not in tr[0]  # a flag the controller does not report is left out
+    (wall,) = tr[0]["obstacles"]  # the wall's centre (6.5, 2) from the start pose (1, 2, 0.4 rad)
+    assert wall["static"] and wall["velocity"] == [0.0, 0.0]
+    assert wall["distance_m"] == pytest.approx(5.5, abs=1e-3)
+    assert wall["bearing_deg"] == pytest.approx(-math.degrees(0.4), abs=0.1)
+    near = ie.run_episode(world, PurePursuit(speed=3.0, lookahead=0.5), 0, route,
+                          ie.EpisodeSettings(max_steps=5, trace_radius=1.0))
+    assert all(r["obstacles"] == [] for r in near["trace"])  # 5.5 m away: outside the radius
+    assert "trace" not in ie.run_episode(world, PurePursuit(), 0, route, ie.EpisodeSettings(max_steps=2))
+    with pytest.raises(ValueError, match="trace_radius"):
+        ie.run_episode(world, PurePursuit(), 0, route, ie.EpisodeSettings(max_steps=2, trace_radius=-1.0))
+
+
 def test_true_velocity_hook_and_metrics():
     class Oracle(PurePursuit):
         uses_true_velocities = True
@@ -414,12 +440,16 @@ def test_short_episode_real_planner_and_gtvel_config():
         ie.resolve_world(base.world, WORLDS),
         lambda: ie.make_controller("neupan", planner_cfg, robot_cfg),
         seeds=[0],
-        settings=ie.EpisodeSettings(max_steps=60),
+        settings=ie.EpisodeSettings(max_steps=60, trace_radius=3.0),
     )
     _check_schema(report)
     ep = report["episodes"][0]
     assert ep["success"] and not ep["collision"], ep
     assert 7.9 < ep["path_length_m"] < 9.0 and ep["min_clearance_m"] > 1.0
+    # the planner's policy flags reach the trace
+    row = ep["trace"][0]
+    assert {"stall", "stall_break", "escape", "danger", "stopped", "min_distance"} <= set(row)
+    assert isinstance(row["stall"], int) and row["escape"] is False
 
 
 _TIMING_KEYS = ("step_ms_median", "step_ms_p95", "step_ms_first", "step_ms_median_after_first",

@@ -169,14 +169,19 @@ class PlannerController:
             obs.points,
             velocities=obs.velocities if self.uses_true_velocities else None,
         )
-        extra = {
-            "stopped": bool(out.stopped),
-            "stall_break": bool(out.stats.stall_break),
-            "min_distance": float(out.min_distance),
-            "opt_states": np.asarray(out.opt_states),
-            "ref_states": np.asarray(out.ref_states),
-        }
+        extra = {**_policy_flags(out),
+                 "opt_states": np.asarray(out.opt_states),
+                 "ref_states": np.asarray(out.ref_states)}
         return ControlResult(np.asarray(out.action, dtype=np.float64), bool(out.arrived), extra)
+
+
+def _policy_flags(out) -> dict[str, Any]:
+    """A planner step's policy state for the runner (counts, and the trace of ``trace_radius``):
+    stopped, the stall break, the stall counter (steps), the guard / escape replacing NRMP's
+    command, the danger trigger and the planner's clearance estimate."""
+    s = out.stats
+    return {"stopped": bool(out.stopped), "stall_break": bool(s.stall_break), "stall": int(s.stall),
+            "escape": bool(s.escape), "danger": bool(s.danger), "min_distance": float(out.min_distance)}
 
 
 def _neupan_factory(cfg, robot_cfg):
@@ -241,9 +246,7 @@ class MfNeuPANController:
         out, diag = self._step(obs, pts)
         vel, ids = multiframe.per_input_estimates(diag, pts.shape[0], pts)
         extra = {
-            "stopped": bool(out.stopped),
-            "stall_break": bool(out.stats.stall_break),
-            "min_distance": float(out.min_distance),
+            **_policy_flags(out),
             "opt_states": np.asarray(out.opt_states),
             "ref_states": np.asarray(out.ref_states),
             "point_velocities": vel,

@@ -55,6 +55,7 @@ class EpisodeSettings:
     record_trajectory: bool = False
     log_level: str = "ERROR"
     repair_phantom_returns: bool = True
+    trace_radius: float = 0.0  # m; > 0: a per-step ``trace`` in each episode (see ``_trace_row``)
 
 
 class _TrackingScore:
@@ -138,6 +139,42 @@ def run_episode(
             env.end(0, **kw)
 
 
+# Controller diagnostics a trace row copies when the controller reports them (ControlResult.extra).
+_TRACE_KEYS = ("stall", "stall_break", "escape", "danger", "stopped", "min_distance")
+
+
+def _trace_row(env, t: int, pose, action, extra: Mapping[str, Any], radius: float) -> dict[str, Any]:
+    """One step of an episode's trace: the pose and the command, the controller's policy flags
+    (``_TRACE_KEYS`` it reports) and every obstacle whose centre lies within ``radius`` of the
+    robot, from the simulator's true state: static or not, centre, velocity, distance and the
+    bearing off the robot's heading (degrees, counter-clockwise; beyond +-90 is behind it)."""
+    row: dict[str, Any] = {"t": int(t), "pose": np.round(pose, 4).tolist(),
+                           "action": np.round(action, 4).tolist()}
+    for k in _TRACE_KEYS:
+        if k in extra:
+            v = extra[k]
+            if isinstance(v, (bool, np.bool_)):
+                row[k] = bool(v)
+            elif isinstance(v, (int, np.integer)):
+                row[k] = int(v)
+            else:
+                row[k] = round(float(v), 4)
+    near = []
+    for o in env.obstacle_list:
+        c = np.asarray(o.state, dtype=np.float64).reshape(-1)[:2]
+        d = c - pose[:2]
+        dist = float(np.hypot(*d))
+        if dist > radius:
+            continue
+        vel = np.zeros(2) if o.static else np.asarray(o.velocity, dtype=np.float64).reshape(-1)[:2]
+        bearing = math.degrees((math.atan2(d[1], d[0]) - pose[2] + math.pi) % (2 * math.pi) - math.pi)
+        near.append({"static": bool(o.static), "center": np.round(c, 3).tolist(),
+                     "velocity": np.round(vel, 3).tolist(), "distance_m": round(dist, 3),
+                     "bearing_deg": round(bearing, 1)})
+    row["obstacles"] = sorted(near, key=lambda o: o["distance_m"])
+    return row
+
+
 def _run_loop(env, controller, seed, route, settings, on_step) -> dict[str, Any]:
     dt = float(env.step_time)
     start = _robot_pose(env)
@@ -161,6 +198,9 @@ def _run_loop(env, controller, seed, route, settings, on_step) -> dict[str, Any]
     score = _TrackingScore()
     shadow_scores: dict[str, _TrackingScore] = {}
     trajectory = [start.tolist()] if settings.record_trajectory else None
+    if settings.trace_radius < 0:
+        raise ValueError(f"trace_radius must be >= 0 (0: off), got {settings.trace_radius}")
+    trace = [] if settings.trace_radius > 0 else None
     start_outlines = _obstacle_outlines(env) if settings.record_trajectory else None
     pose = start
     collision_step = None
@@ -188,6 +228,8 @@ def _run_loop(env, controller, seed, route, settings, on_step) -> dict[str, Any]
         shadow_fn = getattr(controller, "shadow_estimates", None)
         for name, (s_vel, s_ids) in (shadow_fn(obs) if shadow_fn is not None else {}).items():
             shadow_scores.setdefault(name, _TrackingScore()).update(s_vel, s_ids, vel, owners, moving)
+        if trace is not None:
+            trace.append(_trace_row(env, t, pose, action, extra, settings.trace_radius))
         if settings.save_gif:
             opt = extra.get("opt_states")
             if opt is not None:
@@ -241,6 +283,8 @@ def _run_loop(env, controller, seed, route, settings, on_step) -> dict[str, Any]
         ep["trajectory"] = trajectory
         ep["route"] = np.round(full_route.waypoints[:, :2], 3).tolist()
         ep["obstacles"] = start_outlines
+    if trace is not None:
+        ep["trace"] = trace
     ep["_step_ms"] = step_ms  # pooled by summarize(); dropped from the JSON by run_episodes()
     return ep
 
