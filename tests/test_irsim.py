@@ -343,6 +343,25 @@ def test_trace_logs_each_step_the_command_flags_and_the_obstacles_near(tmp_path)
         ie.run_episode(world, PurePursuit(), 0, route, ie.EpisodeSettings(max_steps=2, trace_radius=-1.0))
 
 
+def test_trace_velocities_are_world_frame_for_diff_drive_movers():
+    """A traced mover's velocity is its world-frame [vx, vy] (IR-SIM's velocity_xy), not a
+    diff-drive mover's [v, w]: the one that moved its centre there over the last step (to the
+    turn within that step)."""
+    world = SHARED / "dyna_obs" / "env.yaml"
+    if not world.is_file():
+        pytest.skip("shared reference worlds not available")
+    ep = ie.run_episode(world, PurePursuit(speed=0.0), 0, None,
+                        ie.EpisodeSettings(max_steps=6, trace_radius=1000.0))
+    moved = 0
+    for r0, r1 in zip(ep["trace"][:-1], ep["trace"][1:]):
+        for o0, o1 in zip(*(sorted((o for o in r["obstacles"] if not o["static"]), key=lambda o: o["center"])
+                            for r in (r0, r1))):
+            step = (np.asarray(o1["center"]) - np.asarray(o0["center"])) / 0.1
+            np.testing.assert_allclose(step, o1["velocity"], atol=0.1)
+            moved += np.hypot(*o1["velocity"]) > 0.3
+    assert moved > 0
+
+
 def test_true_velocity_hook_and_metrics():
     class Oracle(PurePursuit):
         uses_true_velocities = True

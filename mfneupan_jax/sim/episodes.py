@@ -146,8 +146,9 @@ _TRACE_KEYS = ("stall", "stall_break", "escape", "danger", "stopped", "min_dista
 def _trace_row(env, t: int, pose, action, extra: Mapping[str, Any], radius: float) -> dict[str, Any]:
     """One step of an episode's trace: the pose and the command, the controller's policy flags
     (``_TRACE_KEYS`` it reports) and every obstacle whose centre lies within ``radius`` of the
-    robot, from the simulator's true state: static or not, centre, velocity, distance and the
-    bearing off the robot's heading (degrees, counter-clockwise; beyond +-90 is behind it)."""
+    robot, from the simulator's true state: static or not, centre, world-frame velocity (the last
+    step's), distance and the bearing off the robot's heading (degrees, counter-clockwise; beyond
+    +-90 is behind it)."""
     row: dict[str, Any] = {"t": int(t), "pose": np.round(pose, 4).tolist(),
                            "action": np.round(action, 4).tolist()}
     for k in _TRACE_KEYS:
@@ -166,7 +167,7 @@ def _trace_row(env, t: int, pose, action, extra: Mapping[str, Any], radius: floa
         dist = float(np.hypot(*d))
         if dist > radius:
             continue
-        vel = np.zeros(2) if o.static else np.asarray(o.velocity, dtype=np.float64).reshape(-1)[:2]
+        vel = np.asarray(o.velocity_xy, dtype=np.float64).reshape(2)  # world [vx, vy], as _observe
         bearing = math.degrees((math.atan2(d[1], d[0]) - pose[2] + math.pi) % (2 * math.pi) - math.pi)
         near.append({"static": bool(o.static), "center": np.round(c, 3).tolist(),
                      "velocity": np.round(vel, 3).tolist(), "distance_m": round(dist, 3),
