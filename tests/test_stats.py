@@ -87,6 +87,13 @@ def test_summarize_reports_wilson_intervals():
     assert "success 8/10 (95% CI 0.49-0.94)" in sim.format_table({"episodes": eps, "summary": s})
 
 
+def _compare_runs_module():
+    spec = importlib.util.spec_from_file_location("compare_runs", ROOT / "eval" / "compare_runs.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def _run_json(path, episodes, world="/x/irsim_worlds/dyna_obs/env.yaml"):
     path.write_text(json.dumps({"episodes": episodes, "summary": {}, "settings": {"world": world}}))
     return path
@@ -113,9 +120,7 @@ def test_compare_runs_entry_point(tmp_path):
 
 
 def test_compare_runs_loads_suite_cells_and_rejects_other_files(tmp_path):
-    spec = importlib.util.spec_from_file_location("compare_runs", ROOT / "eval" / "compare_runs.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = _compare_runs_module()
     suite = tmp_path / "suite.json"
     cells = [{"world": w, "planner": p, "episodes": [_ep(0, "S", 1.0)]}
              for w in ("corridor", "dyna_obs") for p in ("neupan", "mfneupan")]
@@ -137,9 +142,7 @@ def test_compare_runs_loads_suite_cells_and_rejects_other_files(tmp_path):
 
 def test_compare_runs_loads_paper_table_cells_by_variant(tmp_path):
     """An eval/paper_tables.py JSON: its cells are picked by variant and named by the world file."""
-    spec = importlib.util.spec_from_file_location("compare_runs", ROOT / "eval" / "compare_runs.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = _compare_runs_module()
     cells = [{"case": f"case{k}", "world": f"/r/configs/worlds/paper_case{k}.yaml", "variants": v,
               "planner": {"name": v[0]}, "episodes": [_ep(k, "S", float(k))]}
              for k in (1, 4) for v in (["neupan_ref"], ["mfneupan", "mfneupan_none"])]
@@ -159,9 +162,7 @@ def test_compare_runs_split_by_a_field_of_b(tmp_path):
     b_eps = [{**_ep(s, "S" if s != 5 else "C", 10.0 if s < 3 else 12.0), "breaks": 0 if s < 3 else s}
              for s in range(6)]
     b = _run_json(tmp_path / "b.json", b_eps)
-    spec = importlib.util.spec_from_file_location("compare_runs", ROOT / "eval" / "compare_runs.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = _compare_runs_module()
     groups = mod.split_by_field(json.loads(a.read_text())["episodes"], b_eps, "breaks")
     assert [e["seed"] for e in groups["= 0"][1]] == [0, 1, 2]
     assert [e["seed"] for e in groups["> 0"][0]] == [3, 4, 5]
@@ -201,9 +202,7 @@ def test_comparison_markdown_row():
 def test_compare_runs_reads_a_sweep_directory(tmp_path):
     """A directory (a hydra sweep's jobs, one run_irsim.py JSON each) is one run: the episodes
     merged by world in seed order; overlapping seed blocks and empty directories are errors."""
-    spec = importlib.util.spec_from_file_location("compare_runs", ROOT / "eval" / "compare_runs.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = _compare_runs_module()
     sweep = tmp_path / "multirun"
     for job, seeds in (("1", [2, 3]), ("0", [0, 1])):
         (sweep / job).mkdir(parents=True)
