@@ -4,7 +4,8 @@ Notation
 --------
 World frame throughout. From one :func:`mfneupan_jax.perception.perceive` frame: current points
 ``(M, 2)`` with velocities, history points ``(H M, 2)`` (advanced to the current time), static
-memory points ``(S, 2)`` (perception step 11, when enabled); from
+memory points ``(S, 2)`` (perception step 11, when enabled), coasting movers' points ``(C, 2)``
+with velocities (step 12, when enabled); from
 :func:`mfneupan_jax.prediction.predict` on the ``S = max_sources`` moving current points nearest
 the robot: virtual points ``(S, N, 2)`` for steps ``j = 1..N``.
 
@@ -22,12 +23,13 @@ points first (nearest first), then the history and virtual candidates nearest th
     where its virtual points stand in for it. Static points, moving points without virtual points
     and history (and memory) points constrain every step.
 
-* ``source``: 0 current, 1 history, 2 virtual, 3 static memory.
+* ``source``: 0 current, 1 history, 2 virtual, 3 static memory, 4 coasting movers (weighted
+  and moved like history points; no calm gate: they are movers).
 * ``nrmp``: which entries constrain NRMP; the rest (memory points outside a calm scene, with
   ``memory_guard``) are checked by the planner's guard look-ahead only.
 
 The planner receives zero point velocities (the motion is in the virtual points) unless
-``planner_velocities`` is set; then current and history points carry their estimated velocity
+``planner_velocities`` is set; then current, history and coasting points carry their estimated velocity
 (the planner moves them by ``t dt v`` at step ``t``), virtual points zero.
 
 :func:`perceive_predict` is the pure perception + prediction + assembly step;
@@ -145,7 +147,7 @@ class MultiFrameSet(NamedTuple):
     weights: jax.Array  # (P,)
     step_index: jax.Array  # (P,) int32, -1 every step, j only step j
     mask: jax.Array  # (P,) bool
-    source: jax.Array  # (P,) int32: 0 current, 1 history, 2 virtual, 3 static memory
+    source: jax.Array  # (P,) int32: 0 current, 1 history, 2 virtual, 3 static memory, 4 coasting
     nrmp: jax.Array  # (P,) bool: constrains NRMP (False: the guard's look-ahead only)
     num_candidates: jax.Array  # () int32 valid candidates before the nearest-P cap
 
@@ -221,6 +223,14 @@ def assemble(cfg: MultiFrameConfig, qcfg: PredictionConfig, per: PerceptionOutpu
         w.append(jnp.ones(per.memory_mask.shape, jnp.float32))
         sidx.append(jnp.full(per.memory_mask.shape, -1, jnp.int32))
         src.append(jnp.full(per.memory_mask.shape, 3, jnp.int32))
+    if cfg.use_history and per.coast_mask is not None and per.coast_mask.shape[0] > 0:
+        pts.append(per.coast_points)
+        vel.append(per.coast_velocities)
+        msk.append(per.coast_mask)
+        w.append(base_weight(per.coast_velocities))
+        sidx.append(jnp.full(per.coast_mask.shape, -1, jnp.int32))
+        src.append(jnp.full(per.coast_mask.shape, 4, jnp.int32))
+        nrmp.append(jnp.ones(per.coast_mask.shape, bool))
     S, N = pred.mask.shape
     step = pred.step.reshape(S * N)
     vmask = pred.mask.reshape(S * N)
@@ -638,6 +648,7 @@ class MfNeuPAN:
             "multiframe_candidates": int(mf_np.num_candidates),
             "n_history": int(per_np.history_mask.sum()),
             "n_memory": int(per_np.memory_mask.sum()),
+            "n_coast": int(per_np.coast_mask.sum()),
         }
         return out, diag
 

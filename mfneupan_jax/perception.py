@@ -81,6 +81,13 @@ Pipeline of :func:`perceive` (one frame)
     like the history). Faster and unconfirmed points never enter it: a mover that left the view
     is somewhere else by now. It keeps what is behind the robot for longer than the history can
     (a 3 s history costs three times the points), so that backing away is less blind.
+12. *Coasting movers* (``coast_len > 0``; off by default): the points reported at
+    ``coast_min_speed`` or faster that the history drops while out of view move into ``C``
+    world-frame slots with their velocity (one per ``memory_cell`` cell, a free slot, else the
+    oldest) and keep moving at it, every frame by ``dt`` times it, as the history's do: a mover
+    that left the view is assumed to go on as it went. A coasting point is forgotten
+    ``coast_time`` seconds after it was last seen, beyond ``memory_range``, or in the field of
+    view (the scan covers it: a mover still there is seen again).
 
 All state is an explicit pytree (:class:`PerceptionState`); :func:`perceive` is pure, jit-able
 (``cfg`` static) and vmap-able over robots.
@@ -181,6 +188,11 @@ class PerceptionConfig:
       memory_cell: grid cell (m) of the memory: at most one memory point per cell.
       memory_range: memory points farther than this from the robot are forgotten, m.
       memory_max_speed: only points of confirmed tracks slower than this enter the memory, m/s.
+      coast_len: ``C``, slots of the coasting movers (step 12; needs ``history_len >= 1``);
+        0 = off.
+      coast_time: a coasting point is forgotten this many seconds after it was last seen.
+      coast_min_speed: only points reported at least this fast coast, m/s (slower ones: a wall
+        whose partly seen centroid slides comes out at 0.1-0.3 m/s).
       split_radius: ``> 0`` splits a cluster that holds several confirmed tracks (step 6b): a
         track claims a cluster when ``min_pts`` of its points lie within this distance of the
         track's predicted position, m; 0 = off.
@@ -225,6 +237,9 @@ class PerceptionConfig:
     memory_cell: float = 0.15
     memory_range: float = 10.0
     memory_max_speed: float = 0.1
+    coast_len: int = 0
+    coast_time: float = 5.0
+    coast_min_speed: float = 0.3
     split_radius: float = 0.0
 
     def __post_init__(self):
@@ -240,6 +255,15 @@ class PerceptionConfig:
                 raise ValueError("PerceptionConfig.memory_len > 0 needs history_len >= 1: the "
                                  "memory takes the static points the history ring drops")
             for name in ("memory_time", "memory_cell", "memory_range", "memory_max_speed"):
+                if not getattr(self, name) > 0:
+                    raise ValueError(f"PerceptionConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.coast_len < 0:
+            raise ValueError(f"PerceptionConfig.coast_len must be >= 0, got {self.coast_len}")
+        if self.coast_len > 0:
+            if self.history_len < 1:
+                raise ValueError("PerceptionConfig.coast_len > 0 needs history_len >= 1: coasting "
+                                 "takes the moving points the history ring drops")
+            for name in ("coast_time", "coast_min_speed", "memory_cell", "memory_range"):
                 if not getattr(self, name) > 0:
                     raise ValueError(f"PerceptionConfig.{name} must be > 0, got {getattr(self, name)}")
         for name in ("dt", "voxel_size", "eps", "gate", "range_max", "measurement_noise"):
@@ -278,6 +302,10 @@ class PerceptionState(NamedTuple):
     memory_points: jax.Array  # (S, 2) world frame static-point memory
     memory_mask: jax.Array  # (S,) bool
     memory_age: jax.Array  # (S,) int32 frames since the point was last seen
+    coast_points: jax.Array  # (C, 2) world frame coasting movers (step 12)
+    coast_velocities: jax.Array  # (C, 2)
+    coast_mask: jax.Array  # (C,) bool
+    coast_age: jax.Array  # (C,) int32 frames since the point was last seen
     prev_track_id: jax.Array  # (M,) int32 track id of each point of the previous frame (-1 none)
     frame: jax.Array  # () int32 frames processed
 
@@ -311,6 +339,10 @@ class PerceptionOutput(NamedTuple):
     memory_points: jax.Array  # (S, 2) world frame static-point memory (step 11)
     memory_mask: jax.Array  # (S,) bool
     memory_age: jax.Array  # (S,) int32 frames since last seen (> H, disjoint from the history)
+    coast_points: jax.Array  # (C, 2) world frame coasting movers (step 12), advanced to now
+    coast_velocities: jax.Array  # (C, 2)
+    coast_mask: jax.Array  # (C,) bool
+    coast_age: jax.Array  # (C,) int32 frames since last seen (> H)
     track_positions: jax.Array  # (K, 2) filtered positions
     track_velocities: jax.Array  # (K, 2) smoothed velocities (as reported: static/unconfirmed -> 0)
     track_alive: jax.Array  # (K,) bool
@@ -515,10 +547,11 @@ def _in_view(cfg: PerceptionConfig, pose, points):
     return (fwd >= math.cos(min(cfg.fov_half_angle, math.pi)) * dist) & (dist <= cfg.fov_range)
 
 
-def _prune_memory(cfg: PerceptionConfig, pose, mem_p, mem_m, mem_a):
-    """Step 11, first half: ages the memory one frame; drops expired, distant and in-view points."""
+def _prune_memory(cfg: PerceptionConfig, pose, mem_p, mem_m, mem_a, keep_time=None):
+    """Steps 11-12, first half: ages the slots one frame; drops expired (``keep_time``, default
+    ``memory_time``), distant and in-view points."""
     mem_a = mem_a + 1
-    keep_frames = int(round(cfg.memory_time / cfg.dt))
+    keep_frames = int(round((cfg.memory_time if keep_time is None else keep_time) / cfg.dt))
     near = jnp.sum((mem_p - pose[None, :2]) ** 2, axis=-1) <= cfg.memory_range ** 2
     mem_m = mem_m & (mem_a <= keep_frames) & near
     if cfg.prune_history_in_fov:
@@ -526,14 +559,16 @@ def _prune_memory(cfg: PerceptionConfig, pose, mem_p, mem_m, mem_a):
     return mem_m, mem_a
 
 
-def _insert_memory(cfg: PerceptionConfig, pose, mem_p, mem_m, mem_a, cand, cand_m):
-    """Step 11, second half: inserts the static points the history ring drops.
+def _insert_memory(cfg: PerceptionConfig, pose, mem_p, mem_m, mem_a, cand, cand_m, extra=()):
+    """Steps 11-12, second half: inserts the points the history ring drops.
 
-    ``cand (M, 2)``, ``cand_m (M,)``: that frame (``H`` frames old) where it was seen, pruned like
-    the history. A candidate is inserted unless a memory point or an earlier candidate lies in its
-    ``memory_cell`` grid cell; it takes a free slot, else the oldest one.
+    ``cand (M, 2)``, ``cand_m (M,)``: that frame (``H`` frames old), pruned like the history. A
+    candidate is inserted unless a slot point or an earlier candidate lies in its ``memory_cell``
+    grid cell; it takes a free slot, else the oldest one. ``extra``: ``(slot array, candidate
+    array)`` pairs written alongside (the coasting velocities). Returns ``(mem_p, mem_m, mem_a,
+    *extra slot arrays)``.
     """
-    S, M = cfg.memory_len, cand.shape[0]
+    S, M = mem_p.shape[0], cand.shape[0]
     cand_m = cand_m & (jnp.sum((cand - pose[None, :2]) ** 2, axis=-1) <= cfg.memory_range ** 2)
     cell = jnp.floor(cand / cfg.memory_cell).astype(jnp.int32)
     mcell = jnp.floor(mem_p / cfg.memory_cell).astype(jnp.int32)
@@ -548,7 +583,7 @@ def _insert_memory(cfg: PerceptionConfig, pose, mem_p, mem_m, mem_a, cand, cand_
     mem_p = mem_p.at[dest].set(cand, mode="drop")
     mem_m = mem_m.at[dest].set(True, mode="drop")
     mem_a = mem_a.at[dest].set(cfg.history_len, mode="drop")
-    return mem_p, mem_m, mem_a
+    return (mem_p, mem_m, mem_a, *(a.at[dest].set(c, mode="drop") for a, c in extra))
 
 
 # ----------------------------------------------------------------------------- main step
@@ -567,6 +602,10 @@ def init_state(cfg: PerceptionConfig) -> PerceptionState:
         memory_points=jnp.zeros((cfg.memory_len, 2), jnp.float32),
         memory_mask=jnp.zeros((cfg.memory_len,), bool),
         memory_age=jnp.zeros((cfg.memory_len,), jnp.int32),
+        coast_points=jnp.zeros((cfg.coast_len, 2), jnp.float32),
+        coast_velocities=jnp.zeros((cfg.coast_len, 2), jnp.float32),
+        coast_mask=jnp.zeros((cfg.coast_len,), bool),
+        coast_age=jnp.zeros((cfg.coast_len,), jnp.int32),
         prev_track_id=jnp.full((M,), -1, jnp.int32),
         frame=jnp.int32(0),
     )
@@ -664,6 +703,15 @@ def perceive(cfg: PerceptionConfig, state: PerceptionState, cloud, cloud_mask, p
         if cfg.prune_history_in_fov:
             cand_m = cand_m & ~_in_view(cfg, pose, seen_at)
         new_mem = _insert_memory(cfg, pose, mem_p, mem_m, mem_a, seen_at, cand_m)
+    # coasting movers (step 12): advanced, aged and pruned for the output; the state also gets
+    # the moving points of the frame the ring drops now (already advanced to now, out of view)
+    co_p = state.coast_points + cfg.dt * state.coast_velocities
+    co_v, co_m, co_a = state.coast_velocities, state.coast_mask, state.coast_age
+    new_co = (co_p, co_m, co_a, co_v)
+    if cfg.coast_len > 0:  # (then H >= 1)
+        co_m, co_a = _prune_memory(cfg, pose, co_p, co_m, co_a, cfg.coast_time)
+        moving = hm[-1] & (jnp.sum(hv[-1] * hv[-1], axis=-1) >= cfg.coast_min_speed ** 2)
+        new_co = _insert_memory(cfg, pose, co_p, co_m, co_a, hp[-1], moving, ((co_v, hv[-1]),))
     if H > 0:
         new_hp = jnp.concatenate([world[None], hp[:-1]], axis=0)
         new_hv = jnp.concatenate([vel[None], hv[:-1]], axis=0)
@@ -682,6 +730,10 @@ def perceive(cfg: PerceptionConfig, state: PerceptionState, cloud, cloud_mask, p
         memory_points=new_mem[0],
         memory_mask=new_mem[1],
         memory_age=new_mem[2],
+        coast_points=new_co[0],
+        coast_velocities=new_co[3],
+        coast_mask=new_co[1],
+        coast_age=new_co[2],
         prev_track_id=point_id.astype(jnp.int32),
         frame=state.frame + 1,
     )
@@ -708,6 +760,10 @@ def perceive(cfg: PerceptionConfig, state: PerceptionState, cloud, cloud_mask, p
         memory_points=mem_p,
         memory_mask=mem_m,
         memory_age=mem_a,
+        coast_points=co_p,
+        coast_velocities=co_v,
+        coast_mask=co_m,
+        coast_age=co_a,
         track_positions=tracks.x[:, :2],
         track_velocities=v_track,
         track_alive=tracks.alive,

@@ -165,6 +165,27 @@ def test_static_memory_points_join_the_set_as_source_3():
         assert np.all(s.nrmp[s.mask & (s.source != 3)]) and not np.any(s.nrmp[~s.mask])
 
 
+def test_coasting_points_join_the_set_as_source_4_with_their_velocities():
+    pcfg = P.PerceptionConfig(history_len=2, coast_len=32, process_noise=0.5)
+    qcfg, mcfg = Q.PredictionConfig(mode="none"), MF.MultiFrameConfig(max_points=400)
+    rng = np.random.default_rng(4)
+    state, key = P.init_state(pcfg), jax.random.PRNGKey(0)
+    for k in range(20):  # 1 m/s along x
+        state, key, mf, per, pred = _pp(pcfg, qcfg, mcfg, state, key,
+                                        *_pad(_blob([2.0 + 0.1 * k, 0.5], rng)), jnp.zeros(3))
+    for _ in range(4):  # turned away: history, then coasting
+        state, key, mf, per, pred = _pp(pcfg, qcfg, mcfg, state, key, *_pad(np.zeros((0, 2))),
+                                        jnp.array([0.0, 0.0, np.pi]))
+    mf, per = jax.tree.map(np.asarray, (mf, per))
+    co = mf.mask & (mf.source == 4)
+    assert co.sum() == per.coast_mask.sum() > 0 and not np.any(mf.mask & (mf.source != 4))
+    speed = np.linalg.norm(mf.velocities[co], axis=1)
+    assert np.all(speed > 0.3) and np.all(mf.nrmp[co]) and np.all(mf.step_index[co] == -1)
+    np.testing.assert_allclose(mf.weights[co], 1.0 + mcfg.weight_beta * speed, rtol=1e-5)
+    off = MF.MultiFrameConfig(max_points=400, use_history=False)
+    assert not np.any(np.asarray(MF.assemble(off, qcfg, per, pred, jnp.zeros(3)).mask))
+
+
 def test_no_recompile_and_vmap():
     # the configs of the union test: its compiled program (the module's jitted _pp)
     pcfg, qcfg, mcfg = P.PerceptionConfig(), Q.PredictionConfig(), MF.MultiFrameConfig(max_points=400)

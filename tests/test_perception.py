@@ -412,6 +412,79 @@ def test_static_memory_config_errors():
         P.PerceptionConfig(memory_len=-1)
 
 
+def test_coasting_movers_go_on_at_their_velocity_out_of_view_and_are_forgotten():
+    """Step 12: a mover's points that the history drops out of view keep moving at the
+    velocity they were seen with (the same constant-velocity advance as the history), static
+    points never coast, and a coasting point is forgotten after ``coast_time`` or in view."""
+    H = 4
+    cfg = P.PerceptionConfig(history_len=H, coast_len=64, coast_time=1.5, process_noise=0.5)
+    rng = np.random.default_rng(7)
+    box = _blob([3.0, 2.0], rng, n=16)  # static
+    state = P.init_state(cfg)
+    for k in range(25):  # a mover at 1 m/s along x
+        cloud, m = _pad(np.concatenate([box, _blob([2.0 + 0.1 * k, -1.0], rng)]))
+        state, out = _perceive(cfg, state, cloud, m, jnp.zeros(3))
+    o = jax.tree.map(np.asarray, out)
+    moving = o.mask & (np.linalg.norm(o.velocities, axis=1) > 0)
+    assert 5 < moving.sum() < o.mask.sum()
+    assert np.all(np.linalg.norm(o.velocities[moving], axis=1) > 0.3)
+    seen, v_seen = o.points[moving], o.velocities[moving]
+    empty, em = _pad(np.zeros((0, 2)))
+    behind = jnp.array([0.0, 0.0, np.pi])
+    for _ in range(H):  # still in the history: nothing coasts yet
+        state, out = _perceive(cfg, state, empty, em, behind)
+        assert not np.asarray(out.coast_mask).any()
+    for age in range(H + 1, int(round(cfg.coast_time / cfg.dt)) + 1):
+        state, out = _perceive(cfg, state, empty, em, behind)
+        c = jax.tree.map(np.asarray, out)
+        pts, vel = c.coast_points[c.coast_mask], c.coast_velocities[c.coast_mask]
+        assert 0 < pts.shape[0] <= moving.sum() and np.all(c.coast_age[c.coast_mask] == age)
+        assert not c.history_mask.any()
+        # each coasting point is a moving point of the last frame advanced by age dt v
+        d = np.linalg.norm(pts[:, None] - (seen + age * cfg.dt * v_seen)[None], axis=2)
+        assert np.all(np.min(d, axis=1) < 1e-4)
+        np.testing.assert_allclose(vel, v_seen[np.argmin(d, axis=1)])
+        assert np.all(np.linalg.norm(pts - [3.0, 2.0], axis=1) > 0.8)  # the box does not coast
+    snapshot = state
+    state, out = _perceive(cfg, state, empty, em, behind)  # coast_time after the last sighting
+    assert not np.asarray(out.coast_mask).any()
+    # in view with nothing there: forgotten, like the history
+    assert not np.asarray(_perceive(cfg, snapshot, empty, em, jnp.zeros(3))[1].coast_mask).any()
+    # far from the robot: forgotten
+    far = jnp.array([20.0, 0.0, np.pi])
+    assert not np.asarray(_perceive(cfg, snapshot, empty, em, far)[1].coast_mask).any()
+    # off: no slots
+    assert P.init_state(dataclasses.replace(cfg, coast_len=0)).coast_points.shape == (0, 2)
+
+
+def test_coasting_skips_points_slower_than_coast_min_speed():
+    H = 3
+    rng = np.random.default_rng(8)
+    shape = _blob([0.0, 0.0], rng, n=16)
+    empty, em = _pad(np.zeros((0, 2)))
+    for min_speed, expect in ((0.3, False), (0.1, True)):
+        cfg = P.PerceptionConfig(history_len=H, coast_len=64, coast_min_speed=min_speed)
+        state = P.init_state(cfg)
+        for k in range(30):  # 0.2 m/s along y: reported as moving, slower than 0.3 m/s
+            state, out = _perceive(cfg, state, *_pad(shape + [3.0, 0.02 * k]), jnp.zeros(3))
+        o = jax.tree.map(np.asarray, out)
+        speed = np.linalg.norm(o.velocities[o.mask], axis=1)
+        assert np.all((speed > 0.1) & (speed < 0.3))
+        for _ in range(H + 1):
+            state, out = _perceive(cfg, state, empty, em, jnp.array([0.0, 0.0, np.pi]))
+        assert bool(np.asarray(out.coast_mask).any()) == expect
+
+
+def test_coasting_config_errors():
+    with pytest.raises(ValueError, match="history_len"):
+        P.PerceptionConfig(coast_len=8, history_len=0)
+    for key in ("coast_time", "coast_min_speed"):
+        with pytest.raises(ValueError, match=key):
+            P.PerceptionConfig(coast_len=8, **{key: 0.0})
+    with pytest.raises(ValueError, match="coast_len"):
+        P.PerceptionConfig(coast_len=-1)
+
+
 def test_moving_history_points_are_advanced():
     cfg = P.PerceptionConfig(process_noise=0.5)
     rng = np.random.default_rng(2)

@@ -40,3 +40,7 @@ memory_time: 20.0         # s a memory point is kept after it was last seen
 memory_cell: 0.15         # at most one memory point per grid cell (m)
 memory_range: 10.0        # memory points farther from the robot are forgotten (m)
 memory_max_speed: 0.1     # only confirmed tracks slower than this (m/s) enter it: the static ones
+coast_len: 0              # slots of coasting movers (perception step 12): points reported at coast_min_speed
+                          # or faster that left the view keep moving at their velocity; 0 = off
+coast_time: 5.0           # s a coasting point is kept after it was last seen
+coast_min_speed: 0.3      # m/s; slower points do not coast (0.1 coasted a corridor wall's sliding centroid)
