@@ -223,7 +223,7 @@ def assemble(cfg: MultiFrameConfig, qcfg: PredictionConfig, per: PerceptionOutpu
         w.append(jnp.ones(per.memory_mask.shape, jnp.float32))
         sidx.append(jnp.full(per.memory_mask.shape, -1, jnp.int32))
         src.append(jnp.full(per.memory_mask.shape, 3, jnp.int32))
-    if cfg.use_history and per.coast_mask is not None and per.coast_mask.shape[0] > 0:
+    if cfg.use_history and per.coast_mask.shape[0] > 0:
         pts.append(per.coast_points)
         vel.append(per.coast_velocities)
         msk.append(per.coast_mask)

@@ -547,11 +547,11 @@ def _in_view(cfg: PerceptionConfig, pose, points):
     return (fwd >= math.cos(min(cfg.fov_half_angle, math.pi)) * dist) & (dist <= cfg.fov_range)
 
 
-def _prune_memory(cfg: PerceptionConfig, pose, mem_p, mem_m, mem_a, keep_time=None):
-    """Steps 11-12, first half: ages the slots one frame; drops expired (``keep_time``, default
-    ``memory_time``), distant and in-view points."""
+def _prune_memory(cfg: PerceptionConfig, pose, mem_p, mem_m, mem_a, keep_time: float):
+    """Steps 11-12, first half: ages the slots one frame; drops expired (last seen more than
+    ``keep_time`` seconds ago), distant and in-view points."""
     mem_a = mem_a + 1
-    keep_frames = int(round((cfg.memory_time if keep_time is None else keep_time) / cfg.dt))
+    keep_frames = int(round(keep_time / cfg.dt))
     near = jnp.sum((mem_p - pose[None, :2]) ** 2, axis=-1) <= cfg.memory_range ** 2
     mem_m = mem_m & (mem_a <= keep_frames) & near
     if cfg.prune_history_in_fov:
@@ -697,7 +697,7 @@ def perceive(cfg: PerceptionConfig, state: PerceptionState, cloud, cloud_mask, p
         confirmed = has & (tracks.hits[jnp.maximum(slot, 0)] >= cfg.min_hits)
         slow_pt = msk & confirmed & (jnp.sum(vel * vel, axis=-1) < cfg.memory_max_speed ** 2)
         new_hs = jnp.concatenate([slow_pt[None], hs[:-1]], axis=0)
-        mem_m, mem_a = _prune_memory(cfg, pose, mem_p, mem_m, mem_a)
+        mem_m, mem_a = _prune_memory(cfg, pose, mem_p, mem_m, mem_a, cfg.memory_time)
         seen_at = hp[-1] - (H * cfg.dt) * hv[-1]  # where it was seen, not where its velocity took it
         cand_m = hm[-1] & hs[-1]
         if cfg.prune_history_in_fov:
