@@ -110,7 +110,8 @@ def test_world_rollout_is_the_batch_engines_episode_cut_short():
     params = bp.planner.params
     ro = jax.jit(jax.vmap(mjx_world.make_world_rollout(*args, steps=S), in_axes=(None, 0)))(params, keys)
     runner = mjx_world.make_batch_runner(*args, S, 0.1, slots=2, params_argument=True)
-    ep = runner(keys, params)
+    strong = lambda t: jax.tree.map(lambda a: jnp.asarray(np.asarray(a)), t)  # noqa: E731
+    ep = runner(keys, strong(params))  # (host arrays, as the tuner passes them: no weak types)
     for f in ("steps", "path_length", "final_distance", "min_clearance", "collision"):
         np.testing.assert_allclose(np.asarray(getattr(ro.episode, f)), np.asarray(getattr(ep, f)),
                                    atol=1e-4, err_msg=f)
@@ -118,8 +119,6 @@ def test_world_rollout_is_the_batch_engines_episode_cut_short():
     assert ro.dist_to_goal.shape == (2, S) and ro.actions.shape == (2, S, 2)
     assert float(jnp.max(ro.path_length)) > 1.0  # the robot drove
     heavy = params._replace(weights=params.weights._replace(eta=jnp.asarray(40.0, jnp.float32)))
-    strong = lambda t: jax.tree.map(lambda a: jnp.asarray(np.asarray(a)), t)  # noqa: E731
-    runner(keys, strong(params))
     n = runner._cache_size()
     runner(keys, strong(heavy))
     assert runner._cache_size() == n  # new weights: no new compilation
