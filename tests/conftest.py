@@ -25,7 +25,7 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 # The files whose tests take longest (cold cache, 2 cores), longest first. `--dist loadfile`
 # hands whole files to the workers in collection order as they free up; with the long files
 # first the short ones fill in at the end (in name order the longest, test_tuning.py, came last
-# but one, when the other worker had little left to do).
+# but one).
 _LONG_FILES = ("test_tuning.py", "test_perception.py", "test_planner.py", "test_nrmp.py",
                "test_mjx_env.py", "test_multiframe.py", "test_notebooks.py")
 
