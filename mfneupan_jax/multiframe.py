@@ -193,60 +193,47 @@ def assemble(cfg: MultiFrameConfig, qcfg: PredictionConfig, per: PerceptionOutpu
         s = _speed(v)
         return jnp.where(s > thr, 1.0 + cfg.weight_beta * s, 1.0)
 
-    pts = [per.points]
-    vel = [per.velocities]
-    msk = [per.mask]
-    w = [base_weight(per.velocities)]
-    sidx = [jnp.full(per.mask.shape, -1, jnp.int32)]
+    pts, vel, msk, w, sidx, src, nrmp = [], [], [], [], [], [], []
+
+    def add(source, points, velocities, mask, weight, step=None, for_nrmp=None):
+        """One source's candidates: step index -1 and NRMP rows unless given."""
+        pts.append(points)
+        vel.append(velocities)
+        msk.append(mask)
+        w.append(weight)
+        sidx.append(jnp.full(mask.shape, -1, jnp.int32) if step is None else step.astype(jnp.int32))
+        src.append(jnp.full(mask.shape, source, jnp.int32))
+        nrmp.append(jnp.ones(mask.shape, bool) if for_nrmp is None else for_nrmp)
+
+    cur_step = None
     if cfg.mode == "time_indexed" and predicted is not None:
-        sidx = [jnp.where(predicted & per.mask, 0, -1).astype(jnp.int32)]
-    src = [jnp.zeros(per.mask.shape, jnp.int32)]
-    nrmp = [jnp.ones(per.mask.shape, bool)]
+        cur_step = jnp.where(predicted & per.mask, 0, -1)
+    add(0, per.points, per.velocities, per.mask, base_weight(per.velocities), step=cur_step)
     if cfg.use_history and per.history_mask.shape[0] > 0:
-        pts.append(per.history_points)
-        vel.append(per.history_velocities)
-        msk.append(per.history_mask)
-        w.append(base_weight(per.history_velocities))
-        sidx.append(jnp.full(per.history_mask.shape, -1, jnp.int32))
-        src.append(jnp.ones(per.history_mask.shape, jnp.int32))
-        nrmp.append(jnp.ones(per.history_mask.shape, bool))
+        add(1, per.history_points, per.history_velocities, per.history_mask,
+            base_weight(per.history_velocities))
     if cfg.use_history and per.memory_mask.shape[0] > 0:
         mem_mask = mem_nrmp = per.memory_mask
         if cfg.memory_calm_radius > 0:
             mem_nrmp = mem_mask & memory_calm(cfg, per, pose)
             if not cfg.memory_guard:
                 mem_mask = mem_nrmp
-        nrmp.append(mem_nrmp)
-        pts.append(per.memory_points)
-        vel.append(jnp.zeros_like(per.memory_points))
-        msk.append(mem_mask)
-        w.append(jnp.ones(per.memory_mask.shape, jnp.float32))
-        sidx.append(jnp.full(per.memory_mask.shape, -1, jnp.int32))
-        src.append(jnp.full(per.memory_mask.shape, 3, jnp.int32))
+        add(3, per.memory_points, jnp.zeros_like(per.memory_points), mem_mask,
+            jnp.ones(per.memory_mask.shape, jnp.float32), for_nrmp=mem_nrmp)
     if cfg.use_history and per.coast_mask.shape[0] > 0:
-        pts.append(per.coast_points)
-        vel.append(per.coast_velocities)
-        msk.append(per.coast_mask)
-        w.append(base_weight(per.coast_velocities))
-        sidx.append(jnp.full(per.coast_mask.shape, -1, jnp.int32))
-        src.append(jnp.full(per.coast_mask.shape, 4, jnp.int32))
-        nrmp.append(jnp.ones(per.coast_mask.shape, bool))
+        add(4, per.coast_points, per.coast_velocities, per.coast_mask,
+            base_weight(per.coast_velocities))
     S, N = pred.mask.shape
     step = pred.step.reshape(S * N)
     vmask = pred.mask.reshape(S * N)
+    vstep = None
     if cfg.mode == "time_indexed":
         vmask = vmask & (step <= cfg.horizon)
         vstep = jnp.where(vmask, step, -1)
-    else:
-        vstep = jnp.full((S * N,), -1, jnp.int32)
     pv = pred.velocities.reshape(S * N, 2)
-    pts.append(pred.points.reshape(S * N, 2))
-    vel.append(pv)
-    msk.append(vmask)
-    w.append(base_weight(pv) * jnp.power(jnp.float32(cfg.weight_decay), step.astype(jnp.float32)))
-    sidx.append(vstep.astype(jnp.int32))
-    src.append(jnp.full((S * N,), 2, jnp.int32))
-    nrmp.append(jnp.ones((S * N,), bool))
+    add(2, pred.points.reshape(S * N, 2), pv, vmask,
+        base_weight(pv) * jnp.power(jnp.float32(cfg.weight_decay), step.astype(jnp.float32)),
+        step=vstep)
 
     pts, vel, msk = jnp.concatenate(pts), jnp.concatenate(vel), jnp.concatenate(msk)
     w, sidx, src = jnp.concatenate(w), jnp.concatenate(sidx), jnp.concatenate(src)
