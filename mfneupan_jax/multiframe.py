@@ -26,7 +26,8 @@ points first (nearest first), then the history and virtual candidates nearest th
 * ``source``: 0 current, 1 history, 2 virtual, 3 static memory, 4 coasting movers (weighted
   and moved like history points; no calm gate: they are movers).
 * ``nrmp``: which entries constrain NRMP; the rest (memory points outside a calm scene, with
-  ``memory_guard``) are checked by the planner's guard look-ahead only.
+  ``memory_guard``; coasting points, with ``coast_guard``) are checked by the planner's guard
+  look-ahead only.
 
 The planner receives zero point velocities (the motion is in the virtual points) unless
 ``planner_velocities`` is set; then current, history and coasting points carry their estimated velocity
@@ -109,6 +110,10 @@ class MultiFrameConfig:
         for the planner's guard only (``MultiFrameSet.nrmp`` False): its escapes back away from
         a mover at up to 1 m/s, blind, and without them backed into static obstacles the memory
         held (``docs/paper_tables.md``, case 4). NRMP still sees them only in a calm scene.
+      coast_guard: the coasting movers' points (perception step 12, ``coast_len > 0``) constrain
+        the planner's guard look-ahead only (``MultiFrameSet.nrmp`` False), not NRMP: the guard
+        then refuses escapes that back into a mover that left the view, while NRMP plans among
+        what the robot sees. Off: they constrain both.
     """
 
     mode: str = "union"
@@ -124,6 +129,7 @@ class MultiFrameConfig:
     memory_calm_speed: float = 0.3
     memory_gate: str = "robot"
     memory_guard: bool = False
+    coast_guard: bool = False
 
     def __post_init__(self):
         if self.memory_gate not in ("robot", "point"):
@@ -222,7 +228,8 @@ def assemble(cfg: MultiFrameConfig, qcfg: PredictionConfig, per: PerceptionOutpu
             jnp.ones(per.memory_mask.shape, jnp.float32), for_nrmp=mem_nrmp)
     if cfg.use_history and per.coast_mask.shape[0] > 0:
         add(4, per.coast_points, per.coast_velocities, per.coast_mask,
-            base_weight(per.coast_velocities))
+            base_weight(per.coast_velocities),
+            for_nrmp=jnp.zeros_like(per.coast_mask) if cfg.coast_guard else None)
     S, N = pred.mask.shape
     step = pred.step.reshape(S * N)
     vmask = pred.mask.reshape(S * N)
@@ -521,6 +528,8 @@ class MfNeuPAN:
             )
         if abs(perception.dt - planner.cfg.step_time) > 1e-9 or abs(prediction.dt - planner.cfg.step_time) > 1e-9:
             raise ValueError("perception.dt and prediction.dt must equal the planner's step_time")
+        if multiframe.coast_guard and perception.coast_len <= 0:
+            raise ValueError("multiframe.coast_guard needs coasting movers (perception.coast_len > 0)")
         self.multiframe_cfg = multiframe
         self.seed = int(seed)
         self.reset_perception()

@@ -184,6 +184,12 @@ def test_coasting_points_join_the_set_as_source_4_with_their_velocities():
     np.testing.assert_allclose(mf.weights[co], 1.0 + mcfg.weight_beta * speed, rtol=1e-5)
     off = MF.MultiFrameConfig(max_points=400, use_history=False)
     assert not np.any(np.asarray(MF.assemble(off, qcfg, per, pred, jnp.zeros(3)).mask))
+    # coast_guard: the same points, for the guard's look-ahead only
+    g = jax.tree.map(np.asarray, MF.assemble(MF.MultiFrameConfig(max_points=400, coast_guard=True),
+                                             qcfg, per, pred, jnp.zeros(3)))
+    np.testing.assert_array_equal(g.mask, mf.mask)
+    np.testing.assert_array_equal(g.points, mf.points)
+    assert not np.any(g.nrmp[co])
 
 
 def test_no_recompile_and_vmap():
@@ -214,6 +220,10 @@ def test_config_validation():
         MF.MultiFrameConfig(mode="both")
     with pytest.raises(ValueError):
         MF.MultiFrameConfig(max_points=0)
+    from mfneupan_jax.planner import Planner
+
+    with pytest.raises(ValueError, match="coast_guard needs coasting movers"):
+        MF.MfNeuPAN(Planner(), multiframe=MF.MultiFrameConfig(coast_guard=True))
 
 
 @pytest.mark.slow  # a benchmark's smoke run (the perception it times is tested above)

@@ -50,3 +50,4 @@ multiframe:               # mfneupan_jax.multiframe.MultiFrameConfig
   memory_calm_speed: 0.3   # m/s this within that radius (among movers it may hold where one stood still; 0 radius: always)
   memory_gate: robot       # robot: the radius around the robot (all memory in or out) | point: around each memory point
   memory_guard: false      # true: outside a calm scene the memory's points still reach the guard (not NRMP)
+  coast_guard: false       # true: coasting movers' points (perception.coast_len > 0) reach the guard only (not NRMP)
