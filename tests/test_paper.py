@@ -177,6 +177,16 @@ def test_cell_key_and_reusable_cells():
         args = {"world": "configs/worlds/w.yaml", "route": None, "controller": "mfneupan",
                 "planner": {"a": 1, "b": [1, 2]}, "run": run, **changed}
         assert paper.cell_key(**args) != key, changed
+    # a key added later counts only away from the value that runs the code as before it existed
+    mf = {"perception": {"history_len": 10}, "multiframe": {"mode": "union"}}
+    added = {"perception": {"history_len": 10, "coast_len": 0, "coast_time": 5.0, "coast_min_speed": 0.3},
+             "multiframe": {"mode": "union", "coast_guard": False}}
+    assert paper.cell_key("w", None, "mfneupan", added, run) == paper.cell_key("w", None, "mfneupan", mf, run)
+    for group, k, v in [("perception", "coast_len", 128), ("multiframe", "coast_guard", True),
+                        ("perception", "coast_len", False), ("perception", "history_len", 3)]:
+        other = {**added, group: {**added[group], k: v}}
+        assert paper.cell_key("w", None, "mfneupan", other, run) != paper.cell_key("w", None, "mfneupan", mf, run)
+    assert set(paper.NEUTRAL_PLANNER_KEYS) <= {(g, k) for g in added for k in added[g]}
     # IR-SIM runs have no batch: its absence does not count there
     irsim = {**run, "engine": "irsim"}
     assert paper.cell_key("w", None, "c", {}, irsim) == paper.cell_key(

@@ -172,6 +172,35 @@ def plan_cells(tables: Sequence[Mapping[str, Any]],
 # one by one (a 200-seed cell takes seeds 0-99 from a 100-seed report and runs the rest).
 RUN_KEYS = ("max_steps", "arrive_threshold", "robot", "engine", "batch", "chunk")
 
+# Planner config keys added after reports were written, each with the value at which the code runs
+# as it did before the key existed. A cell key leaves such a key out at that value, so a report
+# written before the key (without it) matches a run that has it there; at any other value the key
+# counts. A key belongs here only where that value leaves every episode unchanged (the coasting
+# keys: the reruns of `mfneupan`'s IR-SIM case-3 and case-4 cells gave the same episodes,
+# docs/paper_tables.md; `coast_guard=False` takes the code path that existed before it).
+NEUTRAL_PLANNER_KEYS = {
+    ("perception", "coast_len"): 0,
+    ("perception", "coast_time"): 5.0,
+    ("perception", "coast_min_speed"): 0.3,
+    ("multiframe", "coast_guard"): False,
+}
+
+
+def _is_neutral(value: Any, neutral: Any) -> bool:
+    if isinstance(value, bool) or isinstance(neutral, bool):
+        return value is neutral
+    return isinstance(value, (int, float)) and value == neutral
+
+
+def _without_neutral_keys(planner: Mapping[str, Any]) -> dict[str, Any]:
+    """``planner`` without the :data:`NEUTRAL_PLANNER_KEYS` that stand at their neutral value."""
+    out = dict(planner)
+    for (group, key), neutral in NEUTRAL_PLANNER_KEYS.items():
+        sub = out.get(group)
+        if isinstance(sub, Mapping) and key in sub and _is_neutral(sub[key], neutral):
+            out[group] = {k: v for k, v in sub.items() if k != key}
+    return out
+
 
 def cell_key(world: str, route: str | None, controller: str, planner: Mapping[str, Any],
              run: Mapping[str, Any]) -> str:
@@ -180,13 +209,15 @@ def cell_key(world: str, route: str | None, controller: str, planner: Mapping[st
     Args:
       world, route: the world and route files as the caller names them (relative to the project
         root where they lie inside it, so that a report moves with the checkout).
-      controller, planner: the controller name and its composed planner config.
+      controller, planner: the controller name and its composed planner config (without the
+        :data:`NEUTRAL_PLANNER_KEYS` at their neutral values).
       run: the run's settings; only :data:`RUN_KEYS` count (``batch`` and ``chunk`` only for
         ``engine="mjx"``; a missing key is ``None``, so it never matches a present one).
     """
     mjx = run.get("engine", "irsim") == "mjx"
     picked = {k: run.get(k) for k in RUN_KEYS if mjx or k not in ("batch", "chunk")}
     picked["engine"] = run.get("engine", "irsim")
+    planner = _without_neutral_keys(planner)
     return json.dumps({"world": world, "route": route, "controller": controller, "planner": planner,
                        "run": picked}, sort_keys=True, default=str)
 
