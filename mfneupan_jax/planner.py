@@ -459,7 +459,8 @@ def step(
         (``0``: the current pose only).
       nrmp_mask: optional ``(N,)`` bool; ``False``: the point constrains neither NRMP nor the
         detour, only the guard's look-ahead (and so the stall break's): what the robot remembers
-        behind it among movers (``MultiFrameConfig.memory_guard``). Default: every point does.
+        behind it among movers, or movers that left the view (``MultiFrameConfig.memory_guard``,
+        ``coast_guard``). Default: every point does.
     """
     dune = params.dune
     dtype = state.path.points.dtype
