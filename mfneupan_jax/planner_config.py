@@ -99,6 +99,11 @@ class PlannerConfig:
       stall_break_time: seconds at the stall counter's cap before a stall break (0 disables it;
         needs the guard); see "Stall policy" in :mod:`mfneupan_jax.policies`.
       stall_break_steps: steps a stall break lasts.
+      stall_break_rank: how the break ranks the guard's safe candidates that move:
+        ``"clearance"`` (default) the largest look-ahead score, ``"reference"`` the end nearest
+        the (shifted) reference at step ``guard_horizon``, as the guard itself ranks them.
+      stall_break_clearance: the look-ahead score a break's candidate must keep (m); ``None``:
+        ``guard_threshold``.
       stall_break_radius, stall_break_static_speed: a valid point faster than the speed (m/s)
         within the radius (m) of the robot prevents or ends a break.
       heading_sensitivity: also pass NRMP ``lam_th = d(estimate)/d(th)`` (when its problem has
@@ -178,6 +183,8 @@ class PlannerConfig:
     guard_calm_reverse_speed: float | None = None
     stall_break_time: float = 0.0
     stall_break_steps: int = 10
+    stall_break_rank: str = "clearance"
+    stall_break_clearance: float | None = None
     stall_break_radius: float = 5.0
     stall_break_static_speed: float = 0.3
     stall_policy: bool = True
@@ -240,6 +247,11 @@ class PlannerConfig:
         if self.stall_break_time < 0 or self.stall_break_steps < 1 or self.stall_break_radius < 0:
             raise ValueError("stall_break_time, stall_break_radius must be >= 0 and "
                              "stall_break_steps >= 1")
+        if self.stall_break_rank not in ("clearance", "reference"):
+            raise ValueError(f"stall_break_rank must be 'clearance' or 'reference', got "
+                             f"{self.stall_break_rank!r}")
+        if self.stall_break_clearance is not None and self.stall_break_clearance < 0:
+            raise ValueError(f"stall_break_clearance must be >= 0 or None, got {self.stall_break_clearance}")
         if self.stall_break_time > 0 and not self.guard_horizon:
             raise ValueError("stall_break_time > 0 acts through the guard: set guard_horizon > 0")
         if len(self.guard_unseen_sensor) != 3:

@@ -75,8 +75,11 @@ on stalled steps and down otherwise, capped at ``(stall_time + stall_relax_time)
   for ``stall_break_steps`` steps, its candidate with the largest look-ahead score among those
   that keep ``guard_threshold`` and move (``v != 0``; reversing no faster than
   ``max_reverse_speed``: the robot cannot see behind, and its memory of what it saw there lasts
-  only the history). Ranking them by the end nearest the reference instead, as the guard does,
-  collided in 2 of 30 non_obs episodes (with the 10-frame history). Then NRMP plans again from
+  only the history). Ranking them by the end nearest the reference instead, as the guard does
+  (``stall_break_rank="reference"``), collided in 2 of 30 non_obs episodes with the 10-frame
+  history alone (before the static-point memory), and with the memory once in 60 random_static
+  and once in 60 non_obs episodes (``docs/static_worlds.md``, "Deadlocks");
+  ``stall_break_clearance`` raises the look-ahead score the break's candidates must keep. Then NRMP plans again from
   the new pose, and another break follows if the robot stays stuck. A fast point near (a mover:
   waiting may help there, and backing away blind is how movers hit the robot) ends a break or
   prevents one. Without a safe candidate that moves, the guard's usual choice stands. The break needs a memory of what is
@@ -436,8 +439,10 @@ def guard(cfg: "PlannerConfig", dune: DuneParams, pose, action, u_opt, s_opt, mi
             # (moving, and reversing no faster than NRMP may: a break backs away blind)
             moves = (cands[:, 0] != 0.0) & (cands[:, 0] >= lo)
             moves = jnp.concatenate([jnp.zeros((1,), bool), moves])
-            eligible = moves & (clear >= cfg.guard_threshold)
-            pick = jnp.argmax(jnp.where(eligible, clear, -jnp.inf))
+            keep = cfg.guard_threshold if cfg.stall_break_clearance is None else cfg.stall_break_clearance
+            eligible = moves & (clear >= keep)
+            score = clear if cfg.stall_break_rank == "clearance" else -gap
+            pick = jnp.argmax(jnp.where(eligible, score, -jnp.inf))
             choice = jnp.where(breaking & jnp.any(eligible), pick, choice)
         chosen = u_all[choice]
         stop = (choice > 0) & jnp.all(chosen[0] == 0.0)

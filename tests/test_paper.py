@@ -180,13 +180,16 @@ def test_cell_key_and_reusable_cells():
     # a key added later counts only away from the value that runs the code as before it existed
     mf = {"perception": {"history_len": 10}, "multiframe": {"mode": "union"}}
     added = {"perception": {"history_len": 10, "coast_len": 0, "coast_time": 5.0, "coast_min_speed": 0.3},
-             "multiframe": {"mode": "union", "coast_guard": False}}
+             "multiframe": {"mode": "union", "coast_guard": False}, "stall_break_rank": "clearance",
+             "stall_break_clearance": None}
     assert paper.cell_key("w", None, "mfneupan", added, run) == paper.cell_key("w", None, "mfneupan", mf, run)
     for group, k, v in [("perception", "coast_len", 128), ("multiframe", "coast_guard", True),
-                        ("perception", "coast_len", False), ("perception", "history_len", 3)]:
-        other = {**added, group: {**added[group], k: v}}
+                        ("perception", "coast_len", False), ("perception", "history_len", 3),
+                        (None, "stall_break_rank", "reference"), (None, "stall_break_clearance", 0.4)]:
+        other = {**added, k: v} if group is None else {**added, group: {**added[group], k: v}}
         assert paper.cell_key("w", None, "mfneupan", other, run) != paper.cell_key("w", None, "mfneupan", mf, run)
-    assert set(paper.NEUTRAL_PLANNER_KEYS) <= {(g, k) for g in added for k in added[g]}
+    assert set(paper.NEUTRAL_PLANNER_KEYS) <= {(g, k) for g in added if isinstance(added[g], dict)
+                                               for k in added[g]} | {(None, k) for k in added if not isinstance(added[k], dict)}
     # IR-SIM runs have no batch: its absence does not count there
     irsim = {**run, "engine": "irsim"}
     assert paper.cell_key("w", None, "c", {}, irsim) == paper.cell_key(

@@ -343,6 +343,59 @@ def test_guard_calm_reverse_rules(dune):
         guard(on, -0.3, None)
 
 
+def test_stall_break_rank(dune):
+    """During a break the guard executes a safe candidate that moves, reversing no faster than
+    ``v_lo``: with ``stall_break_rank="clearance"`` the one with the largest look-ahead score,
+    with ``"reference"`` the one ending nearest the reference at step K (brute force over the
+    candidate grid); ``stall_break_clearance`` raises the score they must keep. A wall ahead, the
+    reference off to the left."""
+    T, K = CFG.receding, 10
+    base = dict(guard_horizon=K, guard_speeds=(-1.0, -0.6, 0.0, 0.5, 1.0, 2.0), guard_turns=7,
+                stall_break_time=2.0)
+    wall = np.stack([np.full(31, 1.5), np.linspace(-1.5, 1.5, 31)], axis=1)
+    world = jnp.asarray(np.broadcast_to(wall, (T + 1, 31, 2)), jnp.float32)
+    valid = jnp.ones((T + 1, 31), bool)
+    pose = jnp.zeros(3, jnp.float32)
+    u = jnp.zeros((T, 2), jnp.float32)
+    s = rollout(pose, u, CFG.step_time).astype(jnp.float32)
+    s_ref = jnp.stack([jnp.zeros(T + 1), jnp.linspace(0.0, 2.0, T + 1), jnp.full(T + 1, 1.5)],
+                      axis=1).astype(jnp.float32)
+    v_lo = -0.3
+
+    def pick(rank, keep=None):
+        cfg = pl.PlannerConfig(**base, stall_break_rank=rank, stall_break_clearance=keep)
+        out = jax.jit(P.guard, static_argnums=0)(
+            cfg, dune, pose, u[0], u, s, jnp.float32(0.7), world, valid, s_ref,
+            jnp.zeros((cfg.guard_unseen_frames, 3), jnp.float32),
+            jnp.zeros((cfg.guard_unseen_frames,), bool), jnp.array(True), jnp.array(False),
+            jnp.float32(v_lo))
+        assert bool(out.danger) and bool(out.escaped) and not bool(out.stop)
+        return cfg, np.asarray(out.action)
+
+    cfg, by_clear = pick("clearance")
+    _, by_ref = pick("reference")
+    cands = np.asarray(P.guard_controls(cfg, jnp.float32))
+    trajs = jax.vmap(rollout, in_axes=(None, 0, None))(
+        pose, jnp.broadcast_to(jnp.asarray(cands)[:, None], (len(cands), T, 2)), cfg.step_time)
+    clear = np.asarray(_lookahead_clearance(cfg, dune, trajs, world, valid))
+    gap = np.linalg.norm(np.asarray(trajs)[:, K, :2] - np.asarray(s_ref)[K, :2], axis=-1)
+    ok = (cands[:, 0] != 0.0) & (cands[:, 0] >= v_lo) & (clear >= cfg.guard_threshold)
+    assert ok.sum() >= 3
+    np.testing.assert_allclose(by_clear, cands[np.argmax(np.where(ok, clear, -np.inf))], atol=1e-6)
+    np.testing.assert_allclose(by_ref, cands[np.argmin(np.where(ok, gap, np.inf))], atol=1e-6)
+    end = lambda a: np.asarray(trajs)[np.flatnonzero(np.all(cands == a, axis=1))[0], K]  # noqa: E731
+    assert not np.allclose(by_ref, by_clear) and end(by_ref)[1] > end(by_clear)[1] + 0.05  # to the left
+    # stall_break_clearance: only candidates keeping that score are eligible
+    keep = float(np.median(clear[ok]))
+    _, by_ref_keep = pick("reference", keep)
+    ok_keep = ok & (clear >= keep)
+    np.testing.assert_allclose(by_ref_keep, cands[np.argmin(np.where(ok_keep, gap, np.inf))], atol=1e-6)
+    with pytest.raises(ValueError, match="stall_break_rank"):
+        pl.PlannerConfig(**base, stall_break_rank="nearest")
+    with pytest.raises(ValueError, match="stall_break_clearance"):
+        pl.PlannerConfig(**base, stall_break_clearance=-0.1)
+
+
 def test_is_calm_means_no_fast_point_near():
     cfg = pl.PlannerConfig(stall_break_radius=5.0, stall_break_static_speed=0.3)
     pts = jnp.array([[2.0, 0.0], [8.0, 0.0]])

@@ -71,6 +71,8 @@ guard_calm_reverse_speed: null  # m/s; in a calm scene the guard's candidates re
 # executes its safest moving candidate for stall_break_steps steps. 0 = off (needs the guard).
 stall_break_time: 0.0       # s
 stall_break_steps: 10
+stall_break_rank: clearance  # clearance: the largest look-ahead score | reference: the end nearest the reference
+stall_break_clearance: null  # m; the look-ahead score a break's candidate keeps (null: guard_threshold)
 stall_break_radius: 5.0     # m
 stall_break_static_speed: 0.3  # m/s
 weights:                    # NRMP's differentiable weights (mfneupan_jax.nrmp.NRMPWeights)

@@ -177,8 +177,12 @@ RUN_KEYS = ("max_steps", "arrive_threshold", "robot", "engine", "batch", "chunk"
 # written before the key (without it) matches a run that has it there; at any other value the key
 # counts. A key belongs here only where that value leaves every episode unchanged (the coasting
 # keys: the reruns of `mfneupan`'s IR-SIM case-3 and case-4 cells gave the same episodes,
-# docs/paper_tables.md; `coast_guard=False` takes the code path that existed before it).
+# docs/paper_tables.md; `coast_guard=False`, `stall_break_rank="clearance"` and
+# `stall_break_clearance=None` take the code path that existed before them). A group of
+# ``None``: a key of the planner config itself.
 NEUTRAL_PLANNER_KEYS = {
+    (None, "stall_break_rank"): "clearance",
+    (None, "stall_break_clearance"): None,
     ("perception", "coast_len"): 0,
     ("perception", "coast_time"): 5.0,
     ("perception", "coast_min_speed"): 0.3,
@@ -187,8 +191,12 @@ NEUTRAL_PLANNER_KEYS = {
 
 
 def _is_neutral(value: Any, neutral: Any) -> bool:
+    if neutral is None:
+        return value is None
     if isinstance(value, bool) or isinstance(neutral, bool):
         return value is neutral
+    if isinstance(neutral, str):
+        return value == neutral
     return isinstance(value, (int, float)) and value == neutral
 
 
@@ -196,6 +204,10 @@ def _without_neutral_keys(planner: Mapping[str, Any]) -> dict[str, Any]:
     """``planner`` without the :data:`NEUTRAL_PLANNER_KEYS` that stand at their neutral value."""
     out = dict(planner)
     for (group, key), neutral in NEUTRAL_PLANNER_KEYS.items():
+        if group is None:
+            if key in out and _is_neutral(out[key], neutral):
+                del out[key]
+            continue
         sub = out.get(group)
         if isinstance(sub, Mapping) and key in sub and _is_neutral(sub[key], neutral):
             out[group] = {k: v for k, v in sub.items() if k != key}
