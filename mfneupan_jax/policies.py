@@ -79,11 +79,11 @@ on stalled steps and down otherwise, capped at ``(stall_time + stall_relax_time)
   (``stall_break_rank="reference"``), collided in 2 of 30 non_obs episodes with the 10-frame
   history alone (before the static-point memory), and with the memory once in 60 random_static
   and once in 60 non_obs episodes (``docs/static_worlds.md``, "Deadlocks");
-  ``stall_break_clearance`` raises the look-ahead score the break's candidates must keep. Then NRMP plans again from
-  the new pose, and another break follows if the robot stays stuck. A fast point near (a mover:
-  waiting may help there, and backing away blind is how movers hit the robot) ends a break or
-  prevents one. Without a safe candidate that moves, the guard's usual choice stands. The break needs a memory of what is
-  behind longer than the stall: ``planner=mfneupan`` keeps the static-point memory
+  ``stall_break_clearance`` raises the look-ahead score the break's candidates must keep. Then
+  NRMP plans again from the new pose, and another break follows if the robot stays stuck. A
+  fast point near (a mover: waiting may help there, and backing away blind is how movers hit the
+  robot) ends a break or prevents one. Without a safe candidate that moves, the guard's usual
+  choice stands. The break needs a memory of what is behind longer than the stall: ``planner=mfneupan`` keeps the static-point memory
   (:mod:`mfneupan_jax.perception`, step 11), ``planner=mfneupan_static`` a 3 s history as well
   (``docs/static_worlds.md``).
 

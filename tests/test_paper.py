@@ -188,8 +188,9 @@ def test_cell_key_and_reusable_cells():
                         (None, "stall_break_rank", "reference"), (None, "stall_break_clearance", 0.4)]:
         other = {**added, k: v} if group is None else {**added, group: {**added[group], k: v}}
         assert paper.cell_key("w", None, "mfneupan", other, run) != paper.cell_key("w", None, "mfneupan", mf, run)
-    assert set(paper.NEUTRAL_PLANNER_KEYS) <= {(g, k) for g in added if isinstance(added[g], dict)
-                                               for k in added[g]} | {(None, k) for k in added if not isinstance(added[k], dict)}
+    listed = {(None, k) for k in added if not isinstance(added[k], dict)}
+    listed |= {(g, k) for g in added if isinstance(added[g], dict) for k in added[g]}
+    assert set(paper.NEUTRAL_PLANNER_KEYS) <= listed
     # IR-SIM runs have no batch: its absence does not count there
     irsim = {**run, "engine": "irsim"}
     assert paper.cell_key("w", None, "c", {}, irsim) == paper.cell_key(
