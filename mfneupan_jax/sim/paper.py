@@ -204,13 +204,10 @@ def _without_neutral_keys(planner: Mapping[str, Any]) -> dict[str, Any]:
     """``planner`` without the :data:`NEUTRAL_PLANNER_KEYS` that stand at their neutral value."""
     out = dict(planner)
     for (group, key), neutral in NEUTRAL_PLANNER_KEYS.items():
-        if group is None:
-            if key in out and _is_neutral(out[key], neutral):
-                del out[key]
-            continue
-        sub = out.get(group)
+        sub = out if group is None else out.get(group)
         if isinstance(sub, Mapping) and key in sub and _is_neutral(sub[key], neutral):
-            out[group] = {k: v for k, v in sub.items() if k != key}
+            kept = {k: v for k, v in sub.items() if k != key}
+            out = kept if group is None else {**out, group: kept}
     return out
 
 
