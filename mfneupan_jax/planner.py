@@ -71,6 +71,7 @@ from mfneupan_jax import nrmp as nrmp_lib
 from mfneupan_jax import pan as pan_lib
 from mfneupan_jax import path as path_lib
 from mfneupan_jax import policies
+from mfneupan_jax import reroute as reroute_lib
 from mfneupan_jax.config import ConfigError, from_dict
 from mfneupan_jax.dune import DuneParams, load_dune
 from mfneupan_jax.planner_config import PlannerConfig
@@ -122,6 +123,10 @@ class PlannerState(NamedTuple):
       seen_poses: ``(S, 3)`` sensor poses of the last ``S = guard_unseen_frames`` steps, newest
         first (row ``k`` is ``k`` steps old), kept while ``guard_unseen_speed > 0``;
         ``seen_valid: (S,)`` marks the filled rows.
+      stuck, break_left: the stall break's counters (:func:`mfneupan_jax.policies.stall_break`).
+      reroute_prev: ``(T+1, 2)`` the positions of the last grid re-route's reference, NaN where
+        the last step followed the route (:mod:`mfneupan_jax.reroute`: the next re-route keeps
+        to its side).
     """
 
     path: path_lib.RefPath
@@ -138,6 +143,7 @@ class PlannerState(NamedTuple):
     seen_valid: jax.Array
     stuck: jax.Array
     break_left: jax.Array
+    reroute_prev: jax.Array
 
 
 class PlannerStats(NamedTuple):
@@ -155,6 +161,7 @@ class PlannerStats(NamedTuple):
     d_max: jax.Array  # safety margin d_max used by NRMP this step (relaxed while stalled)
     escape: jax.Array  # bool, the NRMP action was replaced by an escape / guard candidate
     stall_break: jax.Array  # bool, a stall break runs this step ("Stall policy")
+    reroute: jax.Array  # bool, the reference follows the grid re-route (mfneupan_jax.reroute)
     progress: jax.Array  # arc length along the route
     remaining: jax.Array  # remaining arc length
     dist_to_end: jax.Array  # distance to the route end
@@ -249,6 +256,7 @@ def init_state(cfg: PlannerConfig, path: path_lib.RefPath, pose, velocity=None) 
         seen_valid=jnp.zeros((cfg.guard_unseen_frames,), bool),
         stuck=jnp.zeros((), jnp.int32),
         break_left=jnp.zeros((), jnp.int32),
+        reroute_prev=jnp.full((T + 1, 2), jnp.nan, dtype),
     )
 
 
@@ -348,8 +356,16 @@ def _reference_stage(cfg: PlannerConfig, dune: DuneParams, state: PlannerState, 
         stall.long,
     )
     s_ref = policies.shift_reference(ref.s_ref, offset)
+    rerouted, prev = jnp.zeros((), bool), state.reroute_prev
+    if cfg.reroute_cells > 0:
+        static = (inp.d_valid & (inp.sidx == -1)
+                  & (jnp.sum(inp.vel ** 2, axis=-1) < cfg.reroute_speed ** 2))
+        rr = reroute_lib.plan(cfg, dune.h, state.path, pose, ref, inp.pts, static, prev)
+        s_ref, rerouted = jnp.where(rr.use, rr.s_ref, s_ref), rr.use
+        prev = jnp.where(rr.use, rr.s_ref[:, :2], jnp.nan)
     turn = policies.los_turn(cfg, pose, s_ref, stall.long, ref.remaining)
-    return ref._replace(s_ref=s_ref.at[:, 2].add(turn)), stall, offset, offset_hold
+    return (ref._replace(s_ref=s_ref.at[:, 2].add(turn)), stall, offset, offset_hold, rerouted,
+            prev)
 
 
 def _warm_start(cfg: PlannerConfig, state: PlannerState, pose, restart, dtype):
@@ -468,7 +484,8 @@ def step(
     seen_poses, seen_valid = policies.remember_sensor_pose(cfg, pose, state.seen_poses,
                                                            state.seen_valid)
     inp = _inputs(cfg, pose, points, mask, velocities, point_weights, step_index, dtype, nrmp_mask)
-    ref, stall, offset, offset_hold = _reference_stage(cfg, dune, state, pose, inp)
+    ref, stall, offset, offset_hold, rerouted, reroute_prev = _reference_stage(cfg, dune, state,
+                                                                             pose, inp)
     s_bar, u_bar, warm = _warm_start(cfg, state, pose, stall.restart, dtype)
     world, step_valid = _moved_points(cfg, inp, dtype)
     nrmp_valid = step_valid & inp.nrmp[None, :]
@@ -486,6 +503,7 @@ def step(
         warm=pan.sol.warm, last_action=act.action, step_count=state.step_count + 1,
         stall=stall.stall, offset=offset, offset_hold=offset_hold, seen_poses=seen_poses,
         seen_valid=seen_valid, stuck=brk.stuck, break_left=brk.break_left,
+        reroute_prev=reroute_prev,
     )
     stats = PlannerStats(
         nrmp=pan.sol.stats, pan_iterations=pan.used, pan_change=pan.change,
@@ -493,6 +511,7 @@ def step(
         num_dune_points=jnp.sum(inp.d_valid.astype(jnp.int32)), danger=act.danger,
         stall=stall.stall, restart=stall.restart, offset=offset,
         d_max=jnp.asarray(weights.d_max, dtype), escape=act.escaped, stall_break=brk.breaking,
+        reroute=rerouted,
         progress=ref.progress, remaining=ref.remaining, dist_to_end=ref.dist_to_end,
         lateral=ref.lateral,
     )

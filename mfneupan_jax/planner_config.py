@@ -113,6 +113,13 @@ class PlannerConfig:
         the stall policy counts as stalled (``stall_time`` or longer below ``stall_speed``): the
         rows' heading term frees a robot parked in front of a flat obstacle, but while moving it
         makes the paths longer (``docs/paper_tables.md``, "Where the path length comes from").
+      reroute_cells: ``n > 0`` turns on the grid re-route (:mod:`mfneupan_jax.reroute`; 0, off,
+        by default): with static points on the route within ``reroute_lookahead`` m ahead, the
+        reference follows a shortest path round them on an ``n x n`` grid of ``reroute_cell``
+        m cells centred on the robot. A cell within ``max(h) + reroute_clearance`` of a point
+        slower than ``reroute_speed`` (m/s) is blocked; its cost rises by up to
+        ``reroute_margin_cost`` over ``reroute_margin`` m outside that; cells along the last
+        step's re-route cost ``reroute_keep`` (in ``(0, 1]``) times as much.
       stall_policy: ``False`` turns the stall policy (restarts, margin relaxation, detour,
         line-of-sight headings) off: the reference has none.
       stop_policy: without the guard, what happens in danger: ``"escape"`` (default, the escape
@@ -168,6 +175,14 @@ class PlannerConfig:
     detour_step: float = 0.25
     detour_clearance: float = 0.3
     los_lookahead: float = 2.0
+    reroute_cells: int = 0
+    reroute_cell: float = 0.35
+    reroute_lookahead: float = 10.0
+    reroute_clearance: float = 0.3
+    reroute_margin: float = 1.0
+    reroute_margin_cost: float = 4.0
+    reroute_speed: float = 0.3
+    reroute_keep: float = 0.5
     guard_horizon: int = 0
     guard_threshold: float = 0.2
     guard_speeds: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0)
@@ -221,6 +236,14 @@ class PlannerConfig:
             raise ValueError(f"stop_policy must be 'escape' or 'stop', got {self.stop_policy!r}")
         if self.detour_max_offset < 0 or self.detour_step <= 0 or self.detour_clearance < 0:
             raise ValueError("detour_max_offset, detour_clearance must be >= 0, detour_step > 0")
+        if self.reroute_cells < 0 or (self.reroute_cells and self.reroute_cells < 8):
+            raise ValueError(f"reroute_cells must be 0 (off) or >= 8, got {self.reroute_cells}")
+        if (self.reroute_cell <= 0 or self.reroute_lookahead <= 0 or self.reroute_clearance < 0
+                or self.reroute_margin < 0 or self.reroute_margin_cost < 0 or self.reroute_speed < 0
+                or not 0 < self.reroute_keep <= 1):
+            raise ValueError("reroute_cell, reroute_lookahead must be > 0; reroute_clearance, "
+                             "reroute_margin, reroute_margin_cost, reroute_speed >= 0; "
+                             "reroute_keep in (0, 1]")
         if self.los_lookahead <= 0:
             raise ValueError(f"los_lookahead must be > 0, got {self.los_lookahead}")
         if self.stall_d_max < 0:

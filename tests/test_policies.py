@@ -286,7 +286,7 @@ def test_stall_break_starts_only_in_a_calm_scene():
     """At the stall cap for stall_break_time with nothing fast near: a break of
     stall_break_steps; a fast point within stall_break_radius prevents it."""
     cfg = pl.PlannerConfig(guard_horizon=10, stall_break_time=0.3, stall_break_steps=4)
-    state = pl.PlannerState(*([None] * 12), stuck=jnp.int32(3), break_left=jnp.int32(0))
+    state = pl.PlannerState(*([None] * 12), stuck=jnp.int32(3), break_left=jnp.int32(0), reroute_prev=None)
     pts = jnp.array([[2.0, 0.0]], jnp.float32)
     calm = P.stall_break(cfg, state, jnp.int32(30), 30, jnp.zeros(3), pts, jnp.zeros((1, 2)),
                          jnp.ones(1, bool), jnp.array(False))

@@ -149,9 +149,12 @@ def test_mfneupan_world_rollout_gradient_is_finite():
     assert np.isfinite(float(val)) and np.all(np.isfinite(np.asarray(grad)))
 
 
+@pytest.mark.slow
 def test_tune_weights_on_a_world_with_cmaes_checkpoints_and_resumes(tmp_path):
     """world= (the batch engine's scenes), CMA-ES; a one-generation run resumed to two keeps its
-    first generation and adds the second (the generations' keys follow from the iteration)."""
+    first generation and adds the second (the generations' keys follow from the iteration).
+    (Slow: three runs of the entry point, two of them compiling the batch engine, about two
+    minutes; ``tests/test_mjx_env.py`` runs the entry point by default.)"""
     env = dict(os.environ, WANDB_MODE="disabled")
     args = [sys.executable, str(ROOT / "train" / "tune_weights.py"), "world=random_dynamic", "planner=neupan",
             "tune.pairs=1", "tune.batch=2", "tune.eval_batch=2", "world_steps=8", "eval_max_steps=20",

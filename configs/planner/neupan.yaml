@@ -45,6 +45,17 @@ detour_max_offset: 3.0      # m
 detour_step: 0.25           # m
 detour_clearance: 0.3       # m
 los_lookahead: 2.0          # m; line-of-sight reference headings while stalled or detouring
+# Grid re-route (mfneupan_jax.reroute): with static points on the route within reroute_lookahead
+# m ahead, the reference follows a shortest path round them on a reroute_cells x reroute_cells
+# grid of reroute_cell m centred on the robot. 0 cells = off.
+reroute_cells: 0
+reroute_cell: 0.35          # m
+reroute_lookahead: 10.0     # m
+reroute_clearance: 0.3      # m beyond half the robot's larger side: cells nearer a point are blocked
+reroute_margin: 1.0         # m over which a cell's cost falls from 1 + reroute_margin_cost to 1
+reroute_margin_cost: 4.0
+reroute_speed: 0.3          # m/s; slower points count as static
+reroute_keep: 0.5           # cost factor of the cells along the last re-route (keeps its side)
 # Guard (docstring "Stop / escape policy"): the executed plan checked guard_horizon steps ahead
 # against the points moved by their velocities; below guard_threshold it is replaced by the best
 # constant control of {-max_reverse_speed} + guard_speeds x guard_turns turn rates. 0 = off

@@ -178,7 +178,8 @@ RUN_KEYS = ("max_steps", "arrive_threshold", "robot", "engine", "batch", "chunk"
 # counts. A key belongs here only where that value leaves every episode unchanged (the coasting
 # keys: the reruns of `mfneupan`'s IR-SIM case-3 and case-4 cells gave the same episodes,
 # docs/paper_tables.md; `coast_guard=False`, `stall_break_rank="clearance"` and
-# `stall_break_clearance=None` take the code path that existed before them). A group of
+# `stall_break_clearance=None` take the code path that existed before them; with
+# `reroute_cells=0` no re-route key is read). A group of
 # ``None``: a key of the planner config itself.
 NEUTRAL_PLANNER_KEYS = {
     (None, "stall_break_rank"): "clearance",
@@ -187,6 +188,14 @@ NEUTRAL_PLANNER_KEYS = {
     ("perception", "coast_time"): 5.0,
     ("perception", "coast_min_speed"): 0.3,
     ("multiframe", "coast_guard"): False,
+    (None, "reroute_cells"): 0,
+    (None, "reroute_cell"): 0.35,
+    (None, "reroute_lookahead"): 10.0,
+    (None, "reroute_clearance"): 0.3,
+    (None, "reroute_margin"): 1.0,
+    (None, "reroute_margin_cost"): 4.0,
+    (None, "reroute_speed"): 0.3,
+    (None, "reroute_keep"): 0.5,
 }
 
 
