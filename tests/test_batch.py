@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 _IRSIM_KEYS = {
     "seed", "success", "collision", "timeout", "steps", "collision_step", "path_length_m",
     "min_clearance_m", "final_distance_m", "controller_arrived", "stopped_steps",
-    "stall_break_steps", "phantom_returns", "step_ms_median", "step_ms_p95", "step_ms_first",
+    "stall_break_steps", "reroute_steps", "phantom_returns", "step_ms_median", "step_ms_p95", "step_ms_first",
     "step_ms_median_after_first", "step_ms_p95_after_first", "route_length_m",
     "velocity_rmse_mps", "velocity_rmse_moving_mps", "id_switches",
 }

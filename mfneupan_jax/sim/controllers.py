@@ -177,10 +177,11 @@ class PlannerController:
 
 def _policy_flags(out) -> dict[str, Any]:
     """A planner step's policy state for the runner (counts, and the trace of ``trace_radius``):
-    stopped, the stall break, the stall counter (steps), the guard / escape replacing NRMP's
+    stopped, the stall break, the stall counter (steps), the grid re-route, the guard / escape replacing NRMP's
     command, the danger trigger and the planner's clearance estimate."""
     s = out.stats
     return {"stopped": bool(out.stopped), "stall_break": bool(s.stall_break), "stall": int(s.stall),
+            "reroute": bool(s.reroute),
             "escape": bool(s.escape), "danger": bool(s.danger), "min_distance": float(out.min_distance)}
 
 

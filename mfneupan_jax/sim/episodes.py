@@ -194,6 +194,7 @@ def _run_loop(env, controller, seed, route, settings, on_step) -> dict[str, Any]
     steps = 0
     stopped_steps = 0
     break_steps = 0
+    reroute_steps = 0
     phantom_returns = 0
     ctrl_arrived = False
     score = _TrackingScore()
@@ -224,6 +225,7 @@ def _run_loop(env, controller, seed, route, settings, on_step) -> dict[str, Any]
         extra = res.extra or {}
         stopped_steps += int(bool(extra.get("stopped", False)))
         break_steps += int(bool(extra.get("stall_break", False)))
+        reroute_steps += int(bool(extra.get("reroute", False)))
         owners = functools.cache(lambda: _point_owner(env, pts))
         score.update(extra.get("point_velocities"), extra.get("point_track_ids"), vel, owners, moving)
         shadow_fn = getattr(controller, "shadow_estimates", None)
@@ -269,6 +271,7 @@ def _run_loop(env, controller, seed, route, settings, on_step) -> dict[str, Any]
         "controller_arrived": ctrl_arrived,
         "stopped_steps": int(stopped_steps),
         "stall_break_steps": int(break_steps),
+        "reroute_steps": int(reroute_steps),
         "phantom_returns": int(phantom_returns),
         "step_ms_median": med,
         "step_ms_p95": p95,

@@ -112,6 +112,7 @@ class EpisodeBatch(NamedTuple):
     controller_arrived: jax.Array  # bool, the planner's own flag at the last step
     stopped_steps: jax.Array  # int
     stall_break_steps: jax.Array  # int
+    reroute_steps: jax.Array  # int, steps whose reference followed the grid re-route
     vel_sq: jax.Array  # sum of |v_hat - v|^2 over perceived points (MfNeuPAN)
     vel_n: jax.Array
     vel_sq_moving: jax.Array
@@ -128,11 +129,12 @@ class _Out(NamedTuple):
     state: Any
     stopped: jax.Array
     stall_break: jax.Array
+    reroute: jax.Array
 
 
 def _out(o) -> _Out:
     return _Out(action=o.action, arrived=o.arrived, state=o.state, stopped=o.stopped,
-                stall_break=o.stats.stall_break)
+                stall_break=o.stats.stall_break, reroute=o.stats.reroute)
 
 
 def robot_model():
@@ -225,7 +227,7 @@ def _stepper(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: np.ndarray
             robot_vel=jnp.zeros(2, jnp.float32), action=jnp.zeros(2, jnp.float32), pose=start,
             collision=col0, collision_step=jnp.where(col0, 0, -1).astype(jnp.int32),
             path=zero_f, min_clear=jnp.maximum(clr0, 0.0), clear=clr0, arrived=jnp.zeros((), bool),
-            stopped=zero_i, breaks=zero_i, vel_sq=zero_f, vel_n=zero_i, vel_sq_mv=zero_f,
+            stopped=zero_i, breaks=zero_i, reroutes=zero_i, vel_sq=zero_f, vel_n=zero_i, vel_sq_mv=zero_f,
             vel_n_mv=zero_i, poses=jnp.zeros((rec_len, 3), jnp.float32).at[0].set(start),
         )
 
@@ -247,7 +249,8 @@ def _stepper(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: np.ndarray
         if dwa:
             o = dwa_lib.step(cfg, planner.geom, c["pstate"], pose, pts, hit)
             out = _Out(action=o.action, arrived=o.arrived, state=o.state,
-                       stopped=jnp.all(o.action == 0.0), stall_break=jnp.zeros((), bool))
+                       stopped=jnp.all(o.action == 0.0), stall_break=jnp.zeros((), bool),
+                       reroute=jnp.zeros((), bool))
             vel_sq, vel_n, vel_sq_mv, vel_n_mv = zero_f, zero_i, zero_f, zero_i
             mf_new = ()
         elif mf is None:
@@ -302,6 +305,7 @@ def _stepper(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: np.ndarray
             min_clear=jnp.minimum(c["min_clear"], jnp.maximum(clr, 0.0)), clear=clr,
             arrived=out.arrived, stopped=c["stopped"] + out.stopped.astype(jnp.int32),
             breaks=c["breaks"] + out.stall_break.astype(jnp.int32),
+            reroutes=c["reroutes"] + out.reroute.astype(jnp.int32),
             vel_sq=c["vel_sq"] + vel_sq, vel_n=c["vel_n"] + vel_n,
             vel_sq_mv=c["vel_sq_mv"] + vel_sq_mv, vel_n_mv=c["vel_n_mv"] + vel_n_mv,
             poses=(c["poses"].at[jnp.minimum(t1, rec_len - 1)].set(new_pose)
@@ -313,7 +317,8 @@ def _stepper(spec: worlds_lib.WorldSpec, bp: BatchPlanner, waypoints: np.ndarray
             steps=c["t"], collision=c["collision"], collision_step=c["collision_step"],
             path_length=c["path"], min_clearance=c["min_clear"],
             final_distance=jnp.linalg.norm(c["pose"][:2] - end), controller_arrived=c["arrived"],
-            stopped_steps=c["stopped"], stall_break_steps=c["breaks"], vel_sq=c["vel_sq"],
+            stopped_steps=c["stopped"], stall_break_steps=c["breaks"],
+            reroute_steps=c["reroutes"], vel_sq=c["vel_sq"],
             vel_n=c["vel_n"], vel_sq_moving=c["vel_sq_mv"], vel_n_moving=c["vel_n_mv"],
             rvo_overflow=c["obs"].overflow, poses=c["poses"],
         )
@@ -490,6 +495,7 @@ def episode_dicts(batch: EpisodeBatch, seeds, arrive_threshold: float, route_len
             "controller_arrived": bool(b.controller_arrived[i]),
             "stopped_steps": int(b.stopped_steps[i]),
             "stall_break_steps": int(b.stall_break_steps[i]),
+            "reroute_steps": int(b.reroute_steps[i]),
             "phantom_returns": 0,
             "step_ms_median": None,
             "step_ms_p95": None,
