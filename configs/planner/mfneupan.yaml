@@ -23,6 +23,11 @@ guard_calm_reverse: false  # true: with no fast point near, no escape reverses w
 # Measurements: docs/static_worlds.md#one-default-for-static-and-dynamic-worlds.
 reverse_heading_limit: 1.0471975511965976  # rad (60 deg); pi: reverse whenever NRMP wants
 stall_break_time: 2.0     # s at the stall counter's cap before a break (0: off)
+# Static points on the route ahead: the reference goes round them along a shortest path on a
+# 64 x 64 grid of 0.35 m cells (22.4 m) centred on the robot (mfneupan_jax.reroute), instead of
+# parking in front of a block NRMP alone cannot get round. Measurements:
+# docs/paper_tables.md#case-4-the-grid-re-route.
+reroute_cells: 64         # 0: off (the route itself)
 # NRMP as the reference has it while moving: position-only obstacle rows (the heading term only
 # once stalled, where it turns the robot out of a flat front) and no rate bound between the last
 # action and the plan's first control. Both made the paths 7-13 % longer and cost successes among
