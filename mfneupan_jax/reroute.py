@@ -21,7 +21,9 @@ Unseen cells are free. Cells along the last step's re-route cost ``reroute_keep`
 so that the path keeps to the side it chose (two near-equal ways round a block would otherwise
 take turns from step to step, and the robot would follow neither). The distance field is a fixed number (``2 n``) of Bellman-Ford sweeps
 over the grid (:func:`distance_field`, tested against Dijkstra), the path its steepest descent
-from the robot's cell, smoothed by a moving average.
+from the robot's cell, smoothed by a moving average. All of it runs only on steps whose route is
+blocked with a free sample beyond (``lax.cond``; under ``vmap`` every step pays for it): a
+re-routing step costs about twice a plain one on a 2-core CPU.
 
 Shapes: ``N`` points, ``n`` cells a side, ``T + 1`` reference states.
 """
@@ -166,26 +168,35 @@ def plan(cfg: "PlannerConfig", robot_h, path: path_lib.RefPath, pose, ref, pts, 
     tgt_ij = jnp.clip(jnp.floor((samples[k] - origin) / cell).astype(jnp.int32), 0, n - 1)
 
     # 2. The grid, its distance field to the target and the path from the robot's cell.
-    centres = origin[None, :] + cell * (jnp.stack(jnp.meshgrid(
-        jnp.arange(n), jnp.arange(n), indexing="ij"), axis=-1).reshape(-1, 2).astype(dtype) + 0.5)
-    cost = cell_costs(_nearest_distance(centres, pts, static), radius, cfg.reroute_margin,
-                      cfg.reroute_margin_cost)
-    if prev is not None:
-        near_prev = _nearest_distance(centres, jnp.nan_to_num(prev), jnp.all(jnp.isfinite(prev), -1))
-        cost = jnp.where((near_prev <= 1.5 * cell) & (cost < BLOCKED), cfg.reroute_keep * cost, cost)
-    cost = cost.reshape(n, n)
-    D = distance_field(cost, tgt_ij[0] * n + tgt_ij[1], cell, 2 * n)
-    start = jnp.full((2,), n // 2, jnp.int32)  # the robot sits at the grid's centre
-    steps = int(math.ceil(T * cfg.step_time * cfg.ref_speed / cell)) + 2
-    cells = descend(D, cost, start, cell, steps)
-    poly = origin[None, :] + cell * (cells.astype(dtype) + 0.5)
-    # a moving average over three cells straightens the 45-degree steps; the robot starts it
-    smooth = jnp.concatenate([poly[:1], poly, poly[-1:]], axis=0)
-    poly = (smooth[:-2] + smooth[1:-1] + smooth[2:]) / 3.0
-    poly = jnp.concatenate([pose[None, :2], poly[1:]], axis=0)
-    xy, th = _resample(poly, cfg.ref_speed * cfg.step_time, T + 1, ref.s_ref[0, 2])
-    th = th + 2 * jnp.pi * jnp.round((pose[2] - th) / (2 * jnp.pi))  # within pi of the heading
-    s_ref = jnp.concatenate([xy, th[:, None]], axis=1).astype(dtype)
-    cost_to_go = D[start[0], start[1]]
+    def grid_path(_):
+        ij = jnp.stack(jnp.meshgrid(jnp.arange(n), jnp.arange(n), indexing="ij"), axis=-1)
+        centres = origin[None, :] + cell * (ij.reshape(-1, 2).astype(dtype) + 0.5)
+        cost = cell_costs(_nearest_distance(centres, pts, static), radius, cfg.reroute_margin,
+                          cfg.reroute_margin_cost)
+        if prev is not None:
+            near_prev = _nearest_distance(centres, jnp.nan_to_num(prev),
+                                          jnp.all(jnp.isfinite(prev), -1))
+            cost = jnp.where((near_prev <= 1.5 * cell) & (cost < BLOCKED), cfg.reroute_keep * cost,
+                             cost)
+        cost = cost.reshape(n, n)
+        D = distance_field(cost, tgt_ij[0] * n + tgt_ij[1], cell, 2 * n)
+        start = jnp.full((2,), n // 2, jnp.int32)  # the robot sits at the grid's centre
+        steps = int(math.ceil(T * cfg.step_time * cfg.ref_speed / cell)) + 2
+        cells = descend(D, cost, start, cell, steps)
+        poly = origin[None, :] + cell * (cells.astype(dtype) + 0.5)
+        # a moving average over three cells straightens the 45-degree steps; the robot starts it
+        smooth = jnp.concatenate([poly[:1], poly, poly[-1:]], axis=0)
+        poly = (smooth[:-2] + smooth[1:-1] + smooth[2:]) / 3.0
+        poly = jnp.concatenate([pose[None, :2], poly[1:]], axis=0)
+        xy, th = _resample(poly, cfg.ref_speed * cfg.step_time, T + 1, ref.s_ref[0, 2])
+        th = th + 2 * jnp.pi * jnp.round((pose[2] - th) / (2 * jnp.pi))  # within pi of the heading
+        s_ref = jnp.concatenate([xy, th[:, None]], axis=1).astype(dtype)
+        return s_ref, D[start[0], start[1]]
+
+    def no_path(_):
+        return ref.s_ref.astype(dtype), jnp.asarray(jnp.inf, dtype)
+
+    # Without a target the grid is not needed (a real branch unbatched; under vmap both run).
+    s_ref, cost_to_go = jax.lax.cond(blocked & has_target, grid_path, no_path, None)
     use = blocked & has_target & (cost_to_go < 0.5 * BLOCKED * cell)
     return Reroute(use=use, s_ref=s_ref, blocked=blocked, cost=cost_to_go)
