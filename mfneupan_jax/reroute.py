@@ -6,7 +6,9 @@ horizon) cannot go round a block larger than its offset. With ``reroute_cells = 
 step checks whether the route within ``reroute_lookahead`` m ahead of the robot's projection
 passes closer than ``r = max(h) + reroute_clearance`` (``h``: the robot polygon's edge
 distances, so ``max(h)`` is half its larger side) to a *static* point: a valid point that
-constrains NRMP and moves slower than ``reroute_speed`` (movers are NRMP's and the guard's).
+constrains every horizon step (not a time-indexed virtual point) and moves slower than
+``reroute_speed`` (movers are NRMP's and the guard's; a mover's points reported at zero velocity,
+before its track is confirmed, count as static).
 If it does, a shortest 8-connected path is planned on an ``n x n`` grid of ``reroute_cell`` m
 cells centred on the robot, from the robot's cell to the farthest route sample within the
 lookahead that is inside the grid and free, and the horizon's reference states follow that
@@ -19,9 +21,10 @@ Cell costs (per metre): ``1`` in the open, rising linearly to ``1 + reroute_marg
 close to an obstacle) costs nothing. A path through a blocked cell is no path: the route is kept.
 Unseen cells are free. Cells along the last step's re-route cost ``reroute_keep`` times as much,
 so that the path keeps to the side it chose (two near-equal ways round a block would otherwise
-take turns from step to step, and the robot would follow neither). The distance field is a fixed number (``2 n``) of Bellman-Ford sweeps
-over the grid (:func:`distance_field`, tested against Dijkstra), the path its steepest descent
-from the robot's cell, smoothed by a moving average. All of it runs only on steps whose route is
+take turns from step to step, and the robot would follow neither). The distance field is a
+fixed number (``2 n``) of Bellman-Ford sweeps over the grid (:func:`distance_field`, tested
+against Dijkstra), the path its steepest descent from the robot's cell, smoothed by a moving
+average. All of it runs only on steps whose route is
 blocked with a free sample beyond (``lax.cond``; under ``vmap`` every step pays for it): a
 re-routing step costs about twice a plain one on a 2-core CPU.
 
@@ -146,6 +149,9 @@ def plan(cfg: "PlannerConfig", robot_h, path: path_lib.RefPath, pose, ref, pts, 
     valid, slow ones, ``robot_h`` the robot polygon's edge distances, ``prev: (T+1, 2)`` the
     last re-route's reference positions (NaN: none), whose cells cost ``reroute_keep`` times as
     much: the path keeps to the side it chose."""
+    # The grid path is a discrete choice: no gradient flows through it (the tuner differentiates
+    # the planner in its weights; a path's zero-length segments would give NaN).
+    pose, ref, pts, prev = jax.lax.stop_gradient((pose, ref, pts, prev))
     n, cell = cfg.reroute_cells, cfg.reroute_cell
     dtype = pose.dtype
     radius = jnp.max(robot_h) + cfg.reroute_clearance
