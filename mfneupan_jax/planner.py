@@ -22,7 +22,8 @@ One control step (:func:`step`)
    input order); every point dropped is at least as far as every point kept.
 2. *Reference* (:mod:`mfneupan_jax.path`): progress along the route, ``s_ref``, ``v_ref`` (which
    ramps to 0 at the route end, negative when the end lies behind), shifted sideways where the
-   route ahead is blocked (*Detour*).
+   route ahead is blocked (*Detour*), or with ``reroute_cells > 0`` replaced by a shortest grid
+   path round the static points on the route ahead (:mod:`mfneupan_jax.reroute`).
 3. *Warm start*: the previous NRMP controls shifted by one step (last one repeated) are the
    nominal controls; the nominal states are their rollout through the nonlinear unicycle from the
    current pose. The ADMM state is shifted the same way.
