@@ -28,6 +28,9 @@ points first (nearest first), then the history and virtual candidates nearest th
 * ``nrmp``: which entries constrain NRMP; the rest (memory points outside a calm scene, with
   ``memory_guard``; coasting points, with ``coast_guard``) are checked by the planner's guard
   look-ahead only.
+* ``reroute``: which entries the planner's grid re-route may count as static (with
+  ``reroute_tentative`` off, not the current points of tracks not confirmed yet: a mover's points
+  before its track is confirmed are reported at zero velocity).
 
 The planner receives zero point velocities (the motion is in the virtual points) unless
 ``planner_velocities`` is set; then current, history and coasting points carry their estimated velocity
@@ -114,6 +117,11 @@ class MultiFrameConfig:
         the planner's guard look-ahead only (``MultiFrameSet.nrmp`` False), not NRMP: the guard
         then refuses escapes that back into a mover that left the view, while NRMP plans among
         what the robot sees. Off: they constrain both.
+      reroute_tentative: the current points of tracks not confirmed yet (perception's
+        ``point_tentative``: a cluster seen for fewer than ``min_hits`` frames, reported at zero
+        velocity) count as static for the planner's grid re-route (``PlannerConfig.reroute_cells``),
+        as every slow point does. Off: the re-route ignores them until their track is confirmed
+        (NRMP and the guard still see them).
     """
 
     mode: str = "union"
@@ -130,6 +138,7 @@ class MultiFrameConfig:
     memory_gate: str = "robot"
     memory_guard: bool = False
     coast_guard: bool = False
+    reroute_tentative: bool = True
 
     def __post_init__(self):
         if self.memory_gate not in ("robot", "point"):
@@ -155,6 +164,7 @@ class MultiFrameSet(NamedTuple):
     mask: jax.Array  # (P,) bool
     source: jax.Array  # (P,) int32: 0 current, 1 history, 2 virtual, 3 static memory, 4 coasting
     nrmp: jax.Array  # (P,) bool: constrains NRMP (False: the guard's look-ahead only)
+    reroute: jax.Array  # (P,) bool: the grid re-route may count it as static (when slow)
     num_candidates: jax.Array  # () int32 valid candidates before the nearest-P cap
 
 
@@ -199,10 +209,10 @@ def assemble(cfg: MultiFrameConfig, qcfg: PredictionConfig, per: PerceptionOutpu
         s = _speed(v)
         return jnp.where(s > thr, 1.0 + cfg.weight_beta * s, 1.0)
 
-    pts, vel, msk, w, sidx, src, nrmp = [], [], [], [], [], [], []
+    pts, vel, msk, w, sidx, src, nrmp, rr = [], [], [], [], [], [], [], []
 
-    def add(source, points, velocities, mask, weight, step=None, for_nrmp=None):
-        """One source's candidates: step index -1 and NRMP rows unless given."""
+    def add(source, points, velocities, mask, weight, step=None, for_nrmp=None, for_reroute=None):
+        """One source's candidates: step index -1, NRMP and re-route rows unless given."""
         pts.append(points)
         vel.append(velocities)
         msk.append(mask)
@@ -210,11 +220,13 @@ def assemble(cfg: MultiFrameConfig, qcfg: PredictionConfig, per: PerceptionOutpu
         sidx.append(jnp.full(mask.shape, -1, jnp.int32) if step is None else step.astype(jnp.int32))
         src.append(jnp.full(mask.shape, source, jnp.int32))
         nrmp.append(jnp.ones(mask.shape, bool) if for_nrmp is None else for_nrmp)
+        rr.append(jnp.ones(mask.shape, bool) if for_reroute is None else for_reroute)
 
     cur_step = None
     if cfg.mode == "time_indexed" and predicted is not None:
         cur_step = jnp.where(predicted & per.mask, 0, -1)
-    add(0, per.points, per.velocities, per.mask, base_weight(per.velocities), step=cur_step)
+    add(0, per.points, per.velocities, per.mask, base_weight(per.velocities), step=cur_step,
+        for_reroute=None if cfg.reroute_tentative else ~per.point_tentative)
     if cfg.use_history and per.history_mask.shape[0] > 0:
         add(1, per.history_points, per.history_velocities, per.history_mask,
             base_weight(per.history_velocities))
@@ -244,7 +256,7 @@ def assemble(cfg: MultiFrameConfig, qcfg: PredictionConfig, per: PerceptionOutpu
 
     pts, vel, msk = jnp.concatenate(pts), jnp.concatenate(vel), jnp.concatenate(msk)
     w, sidx, src = jnp.concatenate(w), jnp.concatenate(sidx), jnp.concatenate(src)
-    nrmp = jnp.concatenate(nrmp)
+    nrmp, rr = jnp.concatenate(nrmp), jnp.concatenate(rr)
     rel = pts - pose[None, :2]
     d2 = jnp.sum(rel * rel, axis=-1)
     P = min(cfg.max_points, pts.shape[0])
@@ -262,6 +274,7 @@ def assemble(cfg: MultiFrameConfig, qcfg: PredictionConfig, per: PerceptionOutpu
         mask=m,
         source=keep(src, -1),
         nrmp=keep(nrmp, False) & m,
+        reroute=keep(rr, False) & m,
         num_candidates=jnp.sum(msk.astype(jnp.int32)),
     )
     if P < cfg.max_points:  # fewer candidates than slots: pad
@@ -413,7 +426,7 @@ def mf_planner_step(pparams, plcfg, pcfg: PerceptionConfig, qcfg: PredictionConf
     # virtual points already sit at future positions: the planner does not move them again
     vel = jnp.where((mf.source == 2)[:, None], 0.0, mf.velocities) if mcfg.planner_velocities else None
     out = planner_lib.step(pparams, plcfg, plstate, pose, mf.points, mf.mask, vel, mf.weights,
-                           mf.step_index, nrmp_mask=mf.nrmp)
+                           mf.step_index, nrmp_mask=mf.nrmp, reroute_mask=mf.reroute)
     return out, pstate, key, mf, per
 
 

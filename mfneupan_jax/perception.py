@@ -332,6 +332,7 @@ class PerceptionOutput(NamedTuple):
     labels: jax.Array  # (M,) int32 cluster label (DBSCAN, then the step 6b split), -1 noise / padding
     point_track: jax.Array  # (M,) int32 track slot, -1 none
     point_track_id: jax.Array  # (M,) int32 track id, -1 none
+    point_tentative: jax.Array  # (M,) bool: its track is not confirmed yet (hits < min_hits): its zero velocity is no measurement
     history_points: jax.Array  # (H*M, 2) world frame, advanced to the current time
     history_velocities: jax.Array  # (H*M, 2)
     history_mask: jax.Array  # (H*M,) bool
@@ -753,6 +754,7 @@ def perceive(cfg: PerceptionConfig, state: PerceptionState, cloud, cloud_mask, p
         labels=labels,
         point_track=slot.astype(jnp.int32),
         point_track_id=point_id.astype(jnp.int32),
+        point_tentative=msk & has & (tracks.hits[jnp.maximum(slot, 0)] < cfg.min_hits),
         history_points=hp.reshape(H * M, 2),
         history_velocities=hv.reshape(H * M, 2),
         history_mask=hm.reshape(H * M),

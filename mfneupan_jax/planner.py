@@ -322,10 +322,11 @@ class _Inputs(NamedTuple):
     sidx: jax.Array  # (N_d,) int32 step indices (-1: every step)
     d_valid: jax.Array  # (N_d,) valid among the kept
     nrmp: jax.Array  # (N_d,) constrain NRMP (False: the guard's look-ahead only)
+    rr: jax.Array  # (N_d,) the grid re-route may count it as static
 
 
 def _inputs(cfg: PlannerConfig, pose, points, mask, velocities, point_weights, step_index,
-            dtype, nrmp_mask=None) -> _Inputs:
+            dtype, nrmp_mask=None, reroute_mask=None) -> _Inputs:
     """Step 1: mask non-finite points, fill the optional inputs, keep the ``N_d`` nearest."""
     points = jnp.asarray(points, dtype)
     N = points.shape[0]
@@ -342,7 +343,8 @@ def _inputs(cfg: PlannerConfig, pose, points, mask, velocities, point_weights, s
     n_d = min(cfg.dune_max_num, N)
     idx, d_valid = _downsample(valid, n_d, jnp.sum((points - pose[None, :2]) ** 2, axis=-1))
     nrmp = jnp.ones((N,), bool) if nrmp_mask is None else jnp.asarray(nrmp_mask, bool)
-    return _Inputs(valid, points[idx], vel[idx], pw[idx], sidx[idx], d_valid, nrmp[idx])
+    rr = jnp.ones((N,), bool) if reroute_mask is None else jnp.asarray(reroute_mask, bool)
+    return _Inputs(valid, points[idx], vel[idx], pw[idx], sidx[idx], d_valid, nrmp[idx], rr[idx])
 
 
 def _reference_stage(cfg: PlannerConfig, dune: DuneParams, state: PlannerState, pose,
@@ -359,7 +361,7 @@ def _reference_stage(cfg: PlannerConfig, dune: DuneParams, state: PlannerState, 
     s_ref = policies.shift_reference(ref.s_ref, offset)
     rerouted, prev = jnp.zeros((), bool), state.reroute_prev
     if cfg.reroute_cells > 0:
-        static = (inp.d_valid & (inp.sidx == -1)
+        static = (inp.d_valid & inp.rr & (inp.sidx == -1)
                   & (jnp.sum(inp.vel ** 2, axis=-1) < cfg.reroute_speed ** 2))
         rr = reroute_lib.plan(cfg, dune.h, state.path, pose, ref, inp.pts, static, prev)
         s_ref, rerouted = jnp.where(rr.use, rr.s_ref, s_ref), rr.use
@@ -461,6 +463,7 @@ def step(
     point_weights=None,
     step_index=None,
     nrmp_mask=None,
+    reroute_mask=None,
 ) -> PlannerOutput:
     """One control step (pure; jit with ``cfg`` static). See the module docstring.
 
@@ -478,13 +481,17 @@ def step(
         detour, only the guard's look-ahead (and so the stall break's): what the robot remembers
         behind it among movers, or movers that left the view (``MultiFrameConfig.memory_guard``,
         ``coast_guard``). Default: every point does.
+      reroute_mask: optional ``(N,)`` bool; ``False``: the grid re-route never counts the point
+        as static (``reroute_cells > 0``; ``MultiFrameConfig.reroute_tentative``). Default: every
+        slow point that constrains every horizon step may.
     """
     dune = params.dune
     dtype = state.path.points.dtype
     pose = jnp.asarray(pose, dtype)
     seen_poses, seen_valid = policies.remember_sensor_pose(cfg, pose, state.seen_poses,
                                                            state.seen_valid)
-    inp = _inputs(cfg, pose, points, mask, velocities, point_weights, step_index, dtype, nrmp_mask)
+    inp = _inputs(cfg, pose, points, mask, velocities, point_weights, step_index, dtype, nrmp_mask,
+                  reroute_mask)
     ref, stall, offset, offset_hold, rerouted, reroute_prev = _reference_stage(cfg, dune, state,
                                                                              pose, inp)
     s_bar, u_bar, warm = _warm_start(cfg, state, pose, stall.restart, dtype)

@@ -8,7 +8,8 @@ passes closer than ``r = max(h) + reroute_clearance`` (``h``: the robot polygon'
 distances, so ``max(h)`` is half its larger side) to a *static* point: a valid point that
 constrains every horizon step (not a time-indexed virtual point) and moves slower than
 ``reroute_speed`` (movers are NRMP's and the guard's; a mover's points reported at zero velocity,
-before its track is confirmed, count as static).
+before its track is confirmed, count as static unless ``MultiFrameConfig.reroute_tentative`` is
+off; the planner's ``reroute_mask`` input).
 If it does, a shortest 8-connected path is planned on an ``n x n`` grid of ``reroute_cell`` m
 cells centred on the robot, from the robot's cell to the farthest route sample within the
 lookahead that is inside the grid and free, and the horizon's reference states follow that

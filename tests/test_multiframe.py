@@ -426,3 +426,32 @@ def test_memory_points_enter_only_in_a_calm_scene():
         MF.MultiFrameConfig(memory_gate="scene")
     with pytest.raises(ValueError, match="memory_calm"):
         MF.MultiFrameConfig(memory_calm_radius=-1.0)
+
+
+def test_tentative_points_are_kept_from_the_reroute_until_their_track_is_confirmed():
+    """A new cluster's points are ``point_tentative`` (reported at zero velocity) for the first
+    ``min_hits - 1`` frames; with ``reroute_tentative=False`` the set marks them not for the grid
+    re-route (``reroute`` False) while they stay in the set for NRMP; once the track is confirmed
+    they are re-route candidates again. The default keeps every point a candidate."""
+    pcfg = P.PerceptionConfig(min_hits=3)
+    qcfg = Q.PredictionConfig(mode="none")
+    off = MF.MultiFrameConfig(max_points=400, reroute_tentative=False)
+    box = _blob([3.0, 0.0], np.random.default_rng(5))
+    state, key = P.init_state(pcfg), jax.random.PRNGKey(0)
+    seen = []
+    for _ in range(4):
+        state, key, mf, per, _ = _pp(pcfg, qcfg, off, state, key, *_pad(box), jnp.zeros(3))
+        mf, per = jax.tree.map(np.asarray, (mf, per))
+        cur = mf.mask & (mf.source == 0)
+        assert cur.sum() == len(box) and np.all(mf.nrmp[cur])
+        assert np.all(per.point_tentative[per.mask] == per.point_tentative[per.mask][0])
+        seen.append((bool(per.point_tentative[per.mask][0]), bool(np.all(mf.reroute[cur])),
+                     bool(np.any(mf.reroute[cur]))))
+    assert seen == [(True, False, False), (True, False, False), (False, True, True),
+                    (False, True, True)]
+    on = MF.MultiFrameConfig(max_points=400)
+    state, key = P.init_state(pcfg), jax.random.PRNGKey(0)
+    state, key, mf, per, _ = _pp(pcfg, qcfg, on, state, key, *_pad(box), jnp.zeros(3))
+    assert bool(np.all(np.asarray(per.point_tentative)[np.asarray(per.mask)]))
+    assert bool(np.all(np.asarray(mf.reroute)[np.asarray(mf.mask)]))
+    assert not np.any(np.asarray(mf.reroute)[~np.asarray(mf.mask)])

@@ -134,3 +134,23 @@ def test_without_the_reroute_the_robot_parks_at_the_block(dune):
         out = planner.step(pose, block)
         pose = _euler(pose, np.asarray(out.action, np.float64))
     assert not bool(out.arrived) and pose[0] < 10.0
+
+
+def test_reroute_mask_keeps_points_off_the_grid(dune):
+    """``reroute_mask=False`` rows never count as static for the grid: the block straight on the
+    route is re-routed round with the mask all True (the default) and not with it all False,
+    where NRMP still sees the block (its plan slows down in front of it)."""
+    cfg = pl.PlannerConfig(**_GUARD, reroute_cells=64)
+    params = pl.PlannerParams(pl.PlannerWeights(), dune)
+    path = pl.make_path(cfg, [[0, 0, 0], [20, 0, 0]])
+    state = pl.init_state(cfg, path, jnp.zeros(3))
+    block = jnp.asarray(_block(centre=(6.0, 0.0)), jnp.float32)  # free route beyond it within 10 m
+    valid = jnp.ones(block.shape[0], bool)
+    step = lambda rr: pl.step_jit(params, cfg, state, jnp.zeros(3), block, valid,  # noqa: E731
+                                  reroute_mask=rr)
+    on, off = step(valid), step(jnp.zeros_like(valid))
+    assert bool(on.stats.reroute) and not bool(off.stats.reroute)
+    empty = pl.step_jit(params, cfg, state, jnp.zeros(3), block, jnp.zeros_like(valid),
+                        reroute_mask=valid)
+    assert not bool(empty.stats.reroute)
+    assert float(off.opt_controls[:, 0].sum()) < float(empty.opt_controls[:, 0].sum())

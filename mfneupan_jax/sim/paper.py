@@ -188,6 +188,7 @@ NEUTRAL_PLANNER_KEYS = {
     ("perception", "coast_time"): 5.0,
     ("perception", "coast_min_speed"): 0.3,
     ("multiframe", "coast_guard"): False,
+    ("multiframe", "reroute_tentative"): True,
     (None, "reroute_cells"): 0,
     (None, "reroute_cell"): 0.35,
     (None, "reroute_lookahead"): 10.0,
