@@ -56,4 +56,4 @@ multiframe:               # mfneupan_jax.multiframe.MultiFrameConfig
   memory_gate: robot       # robot: the radius around the robot (all memory in or out) | point: around each memory point
   memory_guard: false      # true: outside a calm scene the memory's points still reach the guard (not NRMP)
   coast_guard: false       # true: coasting movers' points (perception.coast_len > 0) reach the guard only (not NRMP)
-  reroute_tentative: true  # false: the grid re-route ignores points of tracks not yet confirmed (reported at zero velocity)
+  reroute_tentative: false  # true: the grid re-route also counts points of tracks not yet confirmed (reported at zero velocity) as static
