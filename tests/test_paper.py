@@ -180,7 +180,8 @@ def test_cell_key_and_reusable_cells():
     # a key added later counts only away from the value that runs the code as before it existed
     mf = {"perception": {"history_len": 10}, "multiframe": {"mode": "union"}}
     added = {"perception": {"history_len": 10, "coast_len": 0, "coast_time": 5.0, "coast_min_speed": 0.3},
-             "multiframe": {"mode": "union", "coast_guard": False}, "stall_break_rank": "clearance",
+             "multiframe": {"mode": "union", "coast_guard": False, "reroute_tentative": True},
+             "stall_break_rank": "clearance",
              "stall_break_clearance": None, "reroute_cells": 0, "reroute_cell": 0.35,
              "reroute_lookahead": 10.0, "reroute_clearance": 0.3, "reroute_margin": 1.0,
              "reroute_margin_cost": 4.0, "reroute_speed": 0.3, "reroute_keep": 0.5}
@@ -188,7 +189,7 @@ def test_cell_key_and_reusable_cells():
     for group, k, v in [("perception", "coast_len", 128), ("multiframe", "coast_guard", True),
                         ("perception", "coast_len", False), ("perception", "history_len", 3),
                         (None, "stall_break_rank", "reference"), (None, "stall_break_clearance", 0.4),
-                        (None, "reroute_cells", 64)]:
+                        (None, "reroute_cells", 64), ("multiframe", "reroute_tentative", False)]:
         other = {**added, k: v} if group is None else {**added, group: {**added[group], k: v}}
         assert paper.cell_key("w", None, "mfneupan", other, run) != paper.cell_key("w", None, "mfneupan", mf, run)
     listed = {(None, k) for k in added if not isinstance(added[k], dict)}

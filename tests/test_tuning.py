@@ -99,6 +99,7 @@ def _small_world_neupan(planner: str = "neupan"):
     return spec, bp, (spec, bp, full.waypoints, full.curve_style, full.min_radius)
 
 
+@pytest.mark.slow  # compiles the tuner's world rollout and the batch runner (about 75 s on 2 cores)
 def test_world_rollout_is_the_batch_engines_episode_cut_short():
     """make_world_rollout's episode of a key, cut at S steps, is make_batch_runner's episode of
     that key with max_steps=S; new weights run through the runner's compiled program."""
