@@ -681,6 +681,7 @@ def perceive(cfg: PerceptionConfig, state: PerceptionState, cloud, cloud_mask, p
         vel = jnp.where(jnp.all(jnp.isfinite(tv), axis=1)[:, None], tv, 0.0)
     vel = jnp.where(msk[:, None], vel, 0.0)
     point_id = jnp.where(has, tracks.track_id[jnp.maximum(slot, 0)], -1)
+    confirmed = has & (tracks.hits[jnp.maximum(slot, 0)] >= cfg.min_hits)
     world = jnp.where(msk[:, None], world, 0.0)
 
     # history: advance stored frames, prune what the sensor sees now, then push this frame
@@ -695,7 +696,6 @@ def perceive(cfg: PerceptionConfig, state: PerceptionState, cloud, cloud_mask, p
     mem_p, mem_m, mem_a = state.memory_points, state.memory_mask, state.memory_age
     new_mem, new_hs = (mem_p, mem_m, mem_a), hs
     if cfg.memory_len > 0:  # (then H >= 1)
-        confirmed = has & (tracks.hits[jnp.maximum(slot, 0)] >= cfg.min_hits)
         slow_pt = msk & confirmed & (jnp.sum(vel * vel, axis=-1) < cfg.memory_max_speed ** 2)
         new_hs = jnp.concatenate([slow_pt[None], hs[:-1]], axis=0)
         mem_m, mem_a = _prune_memory(cfg, pose, mem_p, mem_m, mem_a, cfg.memory_time)
@@ -754,7 +754,7 @@ def perceive(cfg: PerceptionConfig, state: PerceptionState, cloud, cloud_mask, p
         labels=labels,
         point_track=slot.astype(jnp.int32),
         point_track_id=point_id.astype(jnp.int32),
-        point_tentative=msk & has & (tracks.hits[jnp.maximum(slot, 0)] < cfg.min_hits),
+        point_tentative=msk & has & ~confirmed,
         history_points=hp.reshape(H * M, 2),
         history_velocities=hv.reshape(H * M, 2),
         history_mask=hm.reshape(H * M),
